@@ -1,0 +1,62 @@
+"""The proxy of eq. 28, integrated exactly over one control period with its inputs held.
+
+Per joint (all gains diagonal) the proxy is a linear 2-state system driven by the robot position
+q_i and the received proxy position qh_jd:
+
+    Mh qh'' = -Kh [qh' + sh (P_i (qh - q_i) + Ph (qh - qh_jd))] - Dh qh' - P_i (qh - q_i)
+              - Ph (qh - qh_jd)
+            = -(Kh + Dh) qh' - a (P_i + Ph) qh + a (P_i q_i + Ph qh_jd),   a = sh Kh + 1.
+
+With the inputs held over a step (zero-order hold) the exact discretization x+ = Ad x + Bd u
+comes from one matrix exponential per joint, computed once. It is stable for any positive gains:
+the continuous system is, and the exact map preserves that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from teleop.theory.gains import Vec
+
+
+@dataclass(frozen=True)
+class ProxyState:
+    qh: Vec
+    qhd: Vec
+
+
+class Proxy:
+    def __init__(self, *, M_hat: Vec, K_hat: Vec, D_hat: Vec, P: Vec, P_hat: Vec,
+                 sigma_hat: float, dt_s: float) -> None:
+        n = len(M_hat)
+        self.n = n
+        self.dt_s = dt_s
+        self.Ad = np.zeros((n, 2, 2))
+        self.Bd = np.zeros((n, 2, 2))
+        for k in range(n):
+            a = sigma_hat * K_hat[k] + 1.0
+            A = np.array([[0.0, 1.0],
+                          [-a * (P[k] + P_hat[k]) / M_hat[k], -(K_hat[k] + D_hat[k]) / M_hat[k]]])
+            B = np.array([[0.0, 0.0], [a * P[k] / M_hat[k], a * P_hat[k] / M_hat[k]]])
+            # exp([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]: exact ZOH
+            big = np.zeros((4, 4))
+            big[:2, :2] = A
+            big[:2, 2:] = B
+            E = scipy.linalg.expm(big * dt_s)
+            self.Ad[k] = E[:2, :2]
+            self.Bd[k] = E[:2, 2:]
+        # unpack to flat vectors for a fast step (n is 2..7: avoid einsum overhead)
+        self._a00, self._a01 = self.Ad[:, 0, 0].copy(), self.Ad[:, 0, 1].copy()
+        self._a10, self._a11 = self.Ad[:, 1, 0].copy(), self.Ad[:, 1, 1].copy()
+        self._b00, self._b01 = self.Bd[:, 0, 0].copy(), self.Bd[:, 0, 1].copy()
+        self._b10, self._b11 = self.Bd[:, 1, 0].copy(), self.Bd[:, 1, 1].copy()
+
+    def step(self, x: ProxyState, q: Vec, qh_remote: Vec) -> ProxyState:
+        """Advance one period with q_i and qh_jd held."""
+        qh, qhd = x.qh, x.qhd
+        qh_n = self._a00 * qh + self._a01 * qhd + self._b00 * q + self._b01 * qh_remote
+        qhd_n = self._a10 * qh + self._a11 * qhd + self._b10 * q + self._b11 * qh_remote
+        return ProxyState(qh_n, qhd_n)

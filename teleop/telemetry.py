@@ -1,0 +1,129 @@
+"""Per-tick telemetry of one site, and the joint view of both sites by tick.
+
+A site fills a ``TraceBuffer`` row by row (preallocated, no allocation per tick) and ships it in
+column batches; whoever makes the summary or the recording joins master and slave by tick into a
+``JointView``. No controller ever reads telemetry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from teleop.theory.gains import Site
+
+Arr = npt.NDArray[np.float64]
+
+#: vector fields (length n per tick)
+VEC_FIELDS = ("q", "qd", "qh", "qhd", "tau", "tau_ext", "tau_cmd", "remote_q")
+#: scalar fields per tick
+SCALAR_FIELDS = ("age_s", "V2", "saturated", "speed_over", "joint_limit",
+                 "tau_ext_norm", "overrun", "period_s", "hold")
+
+
+@dataclass
+class SiteTrace:
+    """Columns of one site's telemetry over ticks ``tick[0] .. tick[-1]``."""
+
+    site: Site
+    n: int
+    tick: npt.NDArray[np.int64]
+    cols: dict[str, Arr]  # VEC_FIELDS: (N, n); "M": (N, n, n); SCALAR_FIELDS: (N,)
+
+    def __getitem__(self, key: str) -> Arr:
+        return self.cols[key]
+
+    def __len__(self) -> int:
+        return len(self.tick)
+
+    def slice(self, a: int, b: int) -> SiteTrace:
+        return SiteTrace(self.site, self.n, self.tick[a:b],
+                         {k: v[a:b] for k, v in self.cols.items()})
+
+    def to_batch(self) -> dict[str, Any]:
+        """Column batch for the wire (msgpack): raw little-endian bytes per column."""
+        return {
+            "site": self.site, "n": self.n,
+            "tick": self.tick.astype("<i8").tobytes(),
+            "cols": {k: [v.astype("<f8").tobytes(), list(v.shape[1:])]
+                     for k, v in self.cols.items()},
+        }
+
+    @classmethod
+    def from_batch(cls, b: dict[str, Any]) -> SiteTrace:
+        tick = np.frombuffer(b["tick"], dtype="<i8").astype(np.int64)
+        cols = {}
+        for k, (raw, shape) in b["cols"].items():
+            cols[str(k)] = np.frombuffer(raw, dtype="<f8").reshape((-1, *shape)).astype(float)
+        return cls(b["site"], int(b["n"]), tick, cols)
+
+    @classmethod
+    def concat(cls, parts: list[SiteTrace]) -> SiteTrace:
+        if not parts:
+            raise ValueError("no telemetry")
+        parts = sorted(parts, key=lambda p: int(p.tick[0]) if len(p) else 0)
+        tick = np.concatenate([p.tick for p in parts])
+        keys = parts[0].cols.keys()
+        cols = {k: np.concatenate([p.cols[k] for p in parts]) for k in keys}
+        # drop duplicated ticks (a batch re-sent), keep the first
+        _, idx = np.unique(tick, return_index=True)
+        return cls(parts[0].site, parts[0].n, tick[idx], {k: v[idx] for k, v in cols.items()})
+
+
+class TraceBuffer:
+    """Preallocated rows; ``flush()`` hands out the filled rows as a SiteTrace."""
+
+    def __init__(self, site: Site, n: int, capacity: int) -> None:
+        self.site, self.n, self.capacity = site, n, capacity
+        self.tick = np.zeros(capacity, dtype=np.int64)
+        self.cols: dict[str, Arr] = {k: np.zeros((capacity, n)) for k in VEC_FIELDS}
+        self.cols["M"] = np.zeros((capacity, n, n))
+        for k in SCALAR_FIELDS:
+            self.cols[k] = np.zeros(capacity)
+        self.i = 0
+
+    @property
+    def full(self) -> bool:
+        return self.i >= self.capacity
+
+    def row(self, tick: int) -> int:
+        i = self.i
+        self.tick[i] = tick
+        self.i += 1
+        return i
+
+    def flush(self) -> SiteTrace | None:
+        if self.i == 0:
+            return None
+        out = SiteTrace(self.site, self.n, self.tick[: self.i].copy(),
+                        {k: v[: self.i].copy() for k, v in self.cols.items()})
+        self.i = 0
+        return out
+
+
+@dataclass
+class JointView:
+    """Master and slave telemetry on the ticks both have."""
+
+    master: SiteTrace
+    slave: SiteTrace
+    dt_s: float
+    missing_ticks: int  # ticks one site has and the other lacks (0 in lockstep)
+
+    @property
+    def t(self) -> Arr:
+        return self.master.tick.astype(float) * self.dt_s
+
+    @classmethod
+    def join(cls, m: SiteTrace, s: SiteTrace, dt_s: float) -> JointView:
+        common, im, js = np.intersect1d(m.tick, s.tick, return_indices=True)
+        missing = len(m) + len(s) - 2 * len(common)
+        mm = SiteTrace(m.site, m.n, m.tick[im], {k: v[im] for k, v in m.cols.items()})
+        ss = SiteTrace(s.site, s.n, s.tick[js], {k: v[js] for k, v in s.cols.items()})
+        return cls(mm, ss, dt_s, int(missing))
+
+    def error_norm(self) -> Arr:
+        return np.asarray(np.linalg.norm(self.master["q"] - self.slave["q"], axis=1), float)

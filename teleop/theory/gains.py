@@ -1,0 +1,67 @@
+"""Resolved controller gains: every matrix gain is diagonal, stored as its diagonal.
+
+The scenario lets a gain be a scalar, a list (a diagonal) or a per-site table; by the time the
+theory or a controller sees it, it is one float vector of length n per site. Symbols follow the
+paper (Sections III-A, III-B): ``sigma``, ``sigma_hat``, ``P`` (P_i), ``P_hat``, ``D`` (D_i),
+``D_hat``, ``K_hat``, ``M_hat``, ``Q`` (Q_i), ``gamma``, ``mu``, ``nu``, ``zeta``, ``omega``,
+``psi``, ``K0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+Vec = npt.NDArray[np.float64]
+Site = Literal["master", "slave"]
+SITES: tuple[Site, Site] = ("master", "slave")
+
+
+def other(site: Site) -> Site:
+    return "slave" if site == "master" else "master"
+
+
+@dataclass(frozen=True)
+class SiteGains:
+    """Per-site gains (diagonals of length n) and per-site multipliers."""
+
+    P: Vec  # P_i: robot-proxy coupling (eq. 28, 34); P for p+d / didi-direct
+    D: Vec  # D_i: robot damping injection (eq. 34)
+    K0: Vec  # K_i(q') = K0_i + sigma c_i ||q'||^2 I (dynamic interconnection gain)
+    K_hat: Vec  # proxy sliding gain (eq. 28)
+    M_hat: Vec  # proxy inertia (eq. 28)
+    Q: Vec  # Q_i of V2 (eq. 35)
+    mu: float
+    zeta: float
+    omega: float
+    K_v: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
+    K_p: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
+    P_eps: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
+
+
+@dataclass(frozen=True)
+class Gains:
+    """All gains of one controller for both sites."""
+
+    type: str
+    n: int
+    sigma: float
+    sigma_hat: float
+    P_hat: Vec
+    D_hat: Vec
+    gamma: float
+    nu: float
+    psi: float
+    kappa: float  # didi-direct only (Theorem 1 takes kappa as a design number)
+    master: SiteGains
+    slave: SiteGains
+    K0_given: bool = False  # True when the scenario set K0 (the certificate then checks it)
+
+    def site(self, s: Site) -> SiteGains:
+        return self.master if s == "master" else self.slave
+
+    def with_site(self, s: Site, g: SiteGains) -> Gains:
+        return replace(self, master=g) if s == "master" else replace(self, slave=g)
