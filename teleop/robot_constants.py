@@ -1,0 +1,111 @@
+"""Robot constants of a URDF (lambda_1, lambda_2, c), computed once and cached on disk.
+
+The cache is one JSON file per (URDF content, parameters, method version) under
+`$TELEOP_CACHE_DIR/constants/`, default `~/.cache/teleop/constants/`. The key hashes the URDF
+file's bytes (not its path), so an edited URDF is recomputed and a copy elsewhere is a hit.
+Meshes do not enter the key: with `URDF_USE_INERTIA_FROM_FILE` the inertias come from the URDF.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import pathlib
+import tempfile
+
+from teleop.robot import Robot, resolve_urdf
+from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_constants
+
+# Bump when the estimation method changes, so stale cached numbers are not reused.
+METHOD_VERSION = 1
+CACHE_ENV = "TELEOP_CACHE_DIR"
+
+
+def cache_dir() -> pathlib.Path:
+    """Where cached constants live: `$TELEOP_CACHE_DIR/constants` or `~/.cache/teleop/constants`."""
+    root = os.environ.get(CACHE_ENV)
+    base = pathlib.Path(root).expanduser() if root else pathlib.Path.home() / ".cache" / "teleop"
+    return base / "constants"
+
+
+def cache_key(
+    urdf_path: pathlib.Path, *, n_samples: int, seed: int, margin: float, refine: int
+) -> str:
+    """sha256 of the URDF bytes and every parameter that changes the result."""
+    h = hashlib.sha256()
+    h.update(urdf_path.read_bytes())
+    params = {
+        "method_version": METHOD_VERSION,
+        "n_samples": n_samples,
+        "seed": seed,
+        "margin": margin,
+        "refine": refine,
+        "n_starts": N_STARTS,
+        "n_iters": N_ITERS,
+    }
+    h.update(json.dumps(params, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def constants_for(
+    urdf_spec: str,
+    *,
+    n_samples: int = 2000,
+    seed: int = 0,
+    margin: float = 0.10,
+    refine: int = 8,
+    use_cache: bool = True,
+) -> RobotConstants:
+    """Constants of the robot `urdf_spec` (see `teleop.robot.resolve_urdf`) over its joint box.
+
+    A cache hit returns in milliseconds; a miss builds a Robot (no gravity: it does not enter M)
+    and runs `estimate_constants` (about 2 s for the iiwa or the panda at 2000 samples).
+    """
+    path = resolve_urdf(urdf_spec)
+    key = cache_key(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)
+    file = cache_dir() / f"{key}.json"
+    if use_cache:
+        cached = _load(file)
+        if cached is not None:
+            return cached
+    with Robot(str(path), gravity=False) as robot:
+        rc = estimate_constants(
+            robot.mass_matrix,
+            robot.joint_lower,
+            robot.joint_upper,
+            n_samples=n_samples,
+            seed=seed,
+            margin=margin,
+            refine=refine,
+        )
+        name = robot.name
+    if use_cache:
+        _store(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
+    return rc
+
+
+def _load(file: pathlib.Path) -> RobotConstants | None:
+    """The cached constants, or None when absent or unreadable (then they are recomputed)."""
+    try:
+        data = json.loads(file.read_text())
+        return RobotConstants.from_dict(data["constants"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _store(file: pathlib.Path, data: dict[str, object]) -> None:
+    """Atomic write (temp file + rename), so concurrent runs never read half a file."""
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=".tmp-", suffix=".json")
+    except OSError:
+        return  # a read-only cache must not break certify: the constants are returned uncached
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+        os.replace(tmp, file)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
