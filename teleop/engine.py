@@ -112,7 +112,9 @@ class SiteEngine:
         return Held(-1, 0.0, Remote(q0j.copy(), np.zeros(self.n)))
 
     def tick(self, k: int, held: Held, *, period_s: float = 0.0, overrun: bool = False,
-             hold: bool = False) -> Remote:
+             hold: bool = False, t_now_s: float | None = None) -> Remote:
+        """One tick. ``t_now_s``: when the sample is used (wall clock, since the run's start);
+        default the scheduled tick time ``k dt`` (lockstep)."""
         t = k * self.dt
         q, qd = self.robot.state()
         obs = Observation(q, qd)
@@ -132,7 +134,7 @@ class SiteEngine:
             self.robot.step()
         # external torque in the bound checks: the agent's plus the gravity-compensation error
         ext = measured + self.grav_err * g if self.grav_err else measured
-        age = t - held.t_send_s
+        age = (t if t_now_s is None else t_now_s) - held.t_send_s
         speed_over = float(qd @ qd) > self.vbar * self.vbar
         jl = bool(np.any(q < self.lower - 1e-6) or np.any(q > self.upper + 1e-6))
         # the held sample is used until the next tick: the proof needs age + dt <= dbar

@@ -127,3 +127,43 @@ class JointView:
 
     def error_norm(self) -> Arr:
         return np.asarray(np.linalg.norm(self.master["q"] - self.slave["q"], axis=1), float)
+
+
+# --------------------------------------------------------------------------------------------
+# telemetry on the wire (undelayed, on tele/<site>): column batches and one final report
+# --------------------------------------------------------------------------------------------
+
+TELE_VERSION = 1
+
+
+def encode_tele(*, run: str, token: str, site: Site, trace: SiteTrace | None = None,
+                final: dict[str, Any] | None = None) -> bytes:
+    import msgpack
+
+    obj: dict[str, Any] = {"v": TELE_VERSION, "kind": "tele", "run": run, "tok": token,
+                           "site": site, "batch": trace.to_batch() if trace else None,
+                           "final": final}
+    out = msgpack.packb(obj, use_bin_type=True)
+    assert isinstance(out, bytes)
+    return out
+
+
+def decode_tele(buf: bytes, *, run: str, token: str) -> tuple[str, SiteTrace | None,
+                                                               dict[str, Any] | None] | None:
+    """(site, batch, final report) or None for anything that is not this run's telemetry."""
+    import msgpack
+
+    try:
+        obj = msgpack.unpackb(buf, raw=False)
+        if not isinstance(obj, dict) or obj.get("v") != TELE_VERSION or obj.get("kind") != "tele":
+            return None
+        if obj.get("run") != run or obj.get("tok") != token:
+            return None
+        site = obj["site"]
+        if site not in ("master", "slave"):
+            return None
+        batch = SiteTrace.from_batch(obj["batch"]) if obj["batch"] is not None else None
+        final = obj["final"] if isinstance(obj["final"], dict) else None
+        return site, batch, final
+    except Exception:  # garbage on a telemetry key never stops the collector
+        return None

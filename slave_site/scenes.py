@@ -1,0 +1,130 @@
+"""Environment scenes of the slave (``[environment] scene``).
+
+- ``free``: nothing to touch.
+- ``wall``: a rigid box in the slave's PyBullet world whose face lies in the plane through
+  ``position_m`` with outward normal ``normal``. PyBullet resolves the contact; the environment
+  torque is *measured* from the contact points: the force on the robot
+  ``F = f_n n + f_1 d_1 + f_2 d_2`` (normal from the wall to the robot) at each contact point,
+  mapped by ``tau_e += J(p)^T F``.
+- ``soft``: a compliant object beyond the same plane: a penalty spring-damper on the end-effector
+  point, ``F = max(0, k depth - b v_n) n``, applied and measured as ``J^T F``.
+
+``tau_e`` is compared with ``tau_max_nm`` (taubar_e) by the summary; the scene does not clip it:
+a real wall pushes back as hard as it is pushed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+
+from teleop.plan import Plan
+from teleop.robot import Robot
+from teleop.scenario import EnvironmentConfig
+from teleop.theory.gains import Vec
+
+WALL_HALF_THICKNESS_M = 0.05
+WALL_HALF_SIZE_M = 2.0
+
+
+def _quat_x_to(n: Vec) -> list[float]:
+    """Quaternion (x, y, z, w) rotating the x axis onto the unit vector n."""
+    x = np.array([1.0, 0.0, 0.0])
+    axis = np.cross(x, n)
+    s = float(np.linalg.norm(axis))
+    c = float(np.dot(x, n))
+    if s < 1e-12:
+        if c > 0:
+            return [0.0, 0.0, 0.0, 1.0]
+        return [0.0, 0.0, 1.0, 0.0]  # half turn about z
+    axis = axis / s
+    ang = math.atan2(s, c)
+    h = math.sin(ang / 2)
+    return [float(axis[0] * h), float(axis[1] * h), float(axis[2] * h), math.cos(ang / 2)]
+
+
+class Scene:
+    def __init__(self, cfg: EnvironmentConfig, robot: Robot) -> None:
+        self.cfg, self.robot = cfg, robot
+        self.zero = np.zeros(robot.n)
+        n = np.asarray(cfg.normal, float)
+        nn = float(np.linalg.norm(n))
+        self.normal = n / nn if nn > 0 else np.array([-1.0, 0.0, 0.0])
+        self.point = np.asarray(cfg.position_m, float)
+        self.body: int | None = None
+
+    def torque(self, t: float, q: Vec, qd: Vec) -> tuple[Vec, Vec]:
+        return self.zero, self.zero
+
+    def _box(self, *, collide: bool, rgba: list[float]) -> int:
+        cid = self.robot.client_id
+        half = [WALL_HALF_THICKNESS_M, WALL_HALF_SIZE_M, WALL_HALF_SIZE_M]
+        centre = self.point - WALL_HALF_THICKNESS_M * self.normal
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba,
+                                  physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid) \
+            if collide else -1
+        return int(p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=col,
+                                     baseVisualShapeIndex=vis, basePosition=centre.tolist(),
+                                     baseOrientation=_quat_x_to(self.normal),
+                                     physicsClientId=cid))
+
+
+class Free(Scene):
+    pass
+
+
+class Wall(Scene):
+    def __init__(self, cfg: EnvironmentConfig, robot: Robot) -> None:
+        super().__init__(cfg, robot)
+        self.body = self._box(collide=True, rgba=[0.8, 0.2, 0.2, 1.0])
+        cid = robot.client_id
+        # rigid and lossless contact: no restitution bounce, default friction
+        p.changeDynamics(self.body, -1, restitution=0.0, physicsClientId=cid)
+
+    def torque(self, t: float, q: Vec, qd: Vec) -> tuple[Vec, Vec]:
+        rb = self.robot
+        cps = p.getContactPoints(bodyA=rb.body_id, bodyB=self.body, physicsClientId=rb.client_id)
+        if not cps:
+            return self.zero, self.zero
+        tau = np.zeros(rb.n)
+        for c in cps:
+            link = c[3]
+            if link < 0:
+                continue
+            F = c[9] * np.asarray(c[7]) + c[10] * np.asarray(c[11]) + c[12] * np.asarray(c[13])
+            pos, orn = rb.link_pose(link)
+            R = np.array(p.getMatrixFromQuaternion(orn.tolist())).reshape(3, 3)
+            local = R.T @ (np.asarray(c[5]) - pos)
+            J = rb.jacobian(q, link=link, local_position=local)[:3]
+            tau += J.T @ F
+        # physics applies the contact itself: nothing to add, but tau_e is what it measured
+        return self.zero, tau
+
+
+class Soft(Scene):
+    def __init__(self, cfg: EnvironmentConfig, robot: Robot) -> None:
+        super().__init__(cfg, robot)
+        self.body = self._box(collide=False, rgba=[0.2, 0.7, 0.3, 0.4])
+        self.k = cfg.stiffness_n_per_m
+        self.b = cfg.damping_n_s_per_m
+
+    def torque(self, t: float, q: Vec, qd: Vec) -> tuple[Vec, Vec]:
+        rb = self.robot
+        x = rb.ee_position()
+        depth = -float((x - self.point) @ self.normal)
+        if depth <= 0:
+            return self.zero, self.zero
+        J = rb.jacobian(q)[:3]
+        vn = float(self.normal @ (J @ qd))
+        f = max(0.0, self.k * depth - self.b * vn)
+        tau = np.asarray(J.T @ (f * self.normal), float)
+        return tau, tau
+
+
+def make_scene(plan: Plan, robot: Robot) -> Scene:
+    cfg = plan.scenario.s.environment
+    cls: type[Scene] = {"free": Free, "wall": Wall, "soft": Soft}[cfg.scene]
+    return cls(cfg, robot)

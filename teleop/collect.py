@@ -1,0 +1,120 @@
+"""Collects a run's telemetry (tele/<site>) and the middleman's records (net/<dir>) over Zenoh,
+and joins master and slave by tick into the view the summary and the recording are made from."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from teleop import link, wire
+from teleop.plan import Plan
+from teleop.summary import summarize
+from teleop.telemetry import JointView, SiteTrace, decode_tele
+
+DIRS = ("master_to_slave", "slave_to_master")
+
+
+class Collector:
+    def __init__(self, session: Any, run_id: str, token: str, plan: Plan) -> None:
+        self.run, self.token, self.plan = run_id, token, plan
+        keys = link.Keys(run_id)
+        self.tele = {s: link.Mailbox(session, keys.tele(s), maxlen=None)
+                     for s in ("master", "slave")}
+        self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRS}
+        self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
+        self.finals: dict[str, dict[str, Any]] = {}
+        self.netstats: dict[str, dict[str, Any]] = {}
+        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRS}
+        self.last_tick = {"master": -1, "slave": -1}
+
+    def poll(self) -> None:
+        for box in self.tele.values():
+            for raw in box.drain():
+                got = decode_tele(raw, run=self.run, token=self.token)
+                if got is None:
+                    continue
+                site, batch, final = got
+                if batch is not None and len(batch):
+                    self.parts[site].append(batch)
+                    self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
+                if final is not None:
+                    self.finals[site] = final
+        for d, box in self.net.items():
+            for raw in box.drain():
+                m = wire.decode_control(raw, run=self.run, token=self.token)
+                if isinstance(m, wire.NetStats):
+                    self.netstats[m.direction] = m.stats
+                elif isinstance(m, wire.NetRecords):
+                    self.netrecs[d].append(m)
+
+    def progress(self) -> int:
+        self.poll()
+        return min(self.last_tick.values()) + 1
+
+    def wait_final(self, timeout_s: float, need_net: bool = True) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.poll()
+            if len(self.finals) == 2 and (not need_net or len(self.netstats) == 2):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def view(self) -> JointView:
+        m = SiteTrace.concat(self.parts["master"])
+        s = SiteTrace.concat(self.parts["slave"])
+        return JointView.join(m, s, self.plan.dt_s)
+
+    def summary(self, *, wall_time_s: float) -> dict[str, Any]:
+        self.poll()
+        view = self.view()
+        return build_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
+
+    def close(self) -> None:
+        for box in (*self.tele.values(), *self.net.values()):
+            box.close()
+
+
+def _network(direction: str, sender_final: dict[str, Any], receiver_final: dict[str, Any],
+             stats: dict[str, Any] | None) -> dict[str, Any]:
+    st = stats or {}
+    rej: dict[str, int] = {}
+    for src in (st.get("rejected") or {}, receiver_final.get("rejected") or {}):
+        for k, v in src.items():
+            rej[k] = rej.get(k, 0) + int(v)
+    return {
+        "sent": int(sender_final.get("ticks", 0)),
+        "delivered": st.get("delivered"),
+        "lost": st.get("lost"),
+        "duplicated": st.get("duplicated"),
+        "reordered": st.get("reordered"),
+        "rejected": sum(rej.values()),
+        "rejected_by_reason": rej,
+        "added_delay_s": st.get("delay_s"),
+        "release_lateness_s": st.get("lateness_s"),
+    }
+
+
+def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]],
+                  netstats: dict[str, dict[str, Any]], wall_time_s: float,
+                  sites: Sequence[str] = ("master", "slave")) -> dict[str, Any]:
+    fm, fs = finals.get("master", {}), finals.get("slave", {})
+    network = {
+        "master_to_slave": _network("master_to_slave", fm, fs, netstats.get("master_to_slave")),
+        "slave_to_master": _network("slave_to_master", fs, fm, netstats.get("slave_to_master")),
+    }
+    sim_s = len(view.t) * plan.dt_s
+    timing: dict[str, Any] = {
+        "wall_time_s": wall_time_s,
+        "realtime_factor": sim_s / wall_time_s if wall_time_s > 0 else None,
+    }
+    for s in sites:
+        f = finals.get(s, {})
+        timing[s] = {k: f.get(k) for k in ("period_p50_s", "period_p99_s", "period_p999_s",
+                                            "deadline_miss_fraction", "overruns",
+                                            "wall_time_s")}
+    out = summarize(view, plan, network=network, timing=timing)
+    out["complete"] = bool(fm.get("complete")) and bool(fs.get("complete")) \
+        and view.missing_ticks == 0
+    return out

@@ -1,0 +1,305 @@
+"""``teleop run`` (the three-process launcher) and the shared entry of the site processes.
+
+``teleop run`` starts the middleman and both sites as three OS processes on loopback, collects
+their undelayed telemetry over Zenoh, shows progress, and prints the summary. The same processes
+run by hand (``teleop netem|master|slave`` or ``python -m netem|master_site|slave_site``) for two
+terminals or two hosts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from teleop.errors import ConfigError, PeerLost, TeleopError
+
+EXIT_OK, EXIT_FAIL, EXIT_CONFIG, EXIT_PEER, EXIT_INT = 0, 1, 2, 3, 130
+CHILD_READY_TIMEOUT_S = 60.0
+STOP_GRACE_S = 1.5
+
+
+# --------------------------------------------------------------------------------------------
+# shared flags (one place for every process)
+# --------------------------------------------------------------------------------------------
+
+def add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--duration", type=float, metavar="S", help="override run.duration_s")
+    p.add_argument("--clock", choices=("wall", "lockstep"), help="override run.clock")
+    p.add_argument("--seed", type=int, metavar="N", help="override run.seed")
+    p.add_argument("--allow-uncertified", action="store_true",
+                   help="run even if the certificate or the sampled-loop check fails")
+
+
+def add_network_args(p: argparse.ArgumentParser, *, listen_default: str | None = None) -> None:
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default {listen_default or 'none'})")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (e.g. tcp/127.0.0.1:7447)")
+    p.add_argument("--run-id", default="manual", help="run id shared by the three processes")
+    p.add_argument("--token", default=None, help="run token shared by the three processes")
+    p.add_argument("--token-file", default=None, help="read the run token from this file")
+    p.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--quiet", action="store_true")
+
+
+def overrides_of(a: argparse.Namespace) -> dict[str, Any]:
+    o: dict[str, Any] = {}
+    if getattr(a, "duration", None) is not None:
+        o["run.duration_s"] = a.duration
+    if getattr(a, "clock", None) is not None:
+        o["run.clock"] = a.clock
+    if getattr(a, "seed", None) is not None:
+        o["run.seed"] = a.seed
+    return o
+
+
+def token_of(a: argparse.Namespace) -> str:
+    if a.token_file:
+        try:
+            return Path(a.token_file).read_text().strip()
+        except OSError as e:
+            raise ConfigError(f"--token-file {a.token_file}: {e.strerror or e}") from None
+    return a.token or "open"
+
+
+def scenario_args_of(a: argparse.Namespace) -> list[str]:
+    """The scenario flags to hand to a child process, so all three load the same scenario."""
+    out = [str(a.scenario)]
+    for flag, v in (("--duration", a.duration), ("--clock", a.clock), ("--seed", a.seed)):
+        if v is not None:
+            out += [flag, str(v)]
+    return out
+
+
+def load_plan(a: argparse.Namespace) -> Any:
+    from teleop.plan import make_plan
+    from teleop.scenario import load_scenario
+
+    plan = make_plan(load_scenario(a.scenario, overrides_of(a)))
+    check_certified(plan, allow=a.allow_uncertified)
+    return plan
+
+
+def check_certified(plan: Any, *, allow: bool) -> None:
+    cert = plan.cert
+    problems = []
+    if cert.theorem != "none" and not cert.feasible:
+        bad = [k for k, c in cert.conditions.items() if not c.holds]
+        problems.append(f"Theorem {cert.theorem} fails ({', '.join(bad) or 'kappa <= 0'})")
+    if not cert.sampled_ok:
+        problems.append("the sampled-loop check fails at this control rate")
+    if problems and not allow:
+        raise ConfigError(f"{plan.scenario.name}: " + "; ".join(problems)
+                          + " (see `teleop certify`; --allow-uncertified runs it anyway)")
+
+
+# --------------------------------------------------------------------------------------------
+# site processes
+# --------------------------------------------------------------------------------------------
+
+def site_main(role: str, argv: list[str] | None,
+              make_agent: Callable[[Any, Any, bool], Any]) -> int:
+    """Entry of ``python -m master_site`` / ``python -m slave_site``."""
+    from teleop.cli import _Parser
+    from teleop.link import install_signal_handlers
+    from teleop.site import SiteOptions, run_site
+
+    p = _Parser(prog=f"python -m {role}_site", description=f"the {role} site process")
+    add_scenario_args(p)
+    add_network_args(p)
+    p.add_argument("--gui", action="store_true", help="open a PyBullet window (needs a display)")
+    a = p.parse_args(argv)
+    stop = install_signal_handlers()
+    try:
+        plan = load_plan(a)
+        listen = a.listen or []
+        connect = a.connect or ([] if listen else ["tcp/127.0.0.1:7447"])
+        opts = SiteOptions(role=role, run_id=a.run_id, token=token_of(a), listen=listen,  # type: ignore[arg-type]
+                           connect=connect, gui=a.gui, ready_file=a.ready_file, quiet=a.quiet)
+        return run_site(plan, opts, lambda pl, rb: make_agent(pl, rb, a.gui), stop)
+    except TeleopError as e:
+        print(f"[{role}] error: {e}", file=sys.stderr, flush=True)
+        return e.exit_code
+    except KeyboardInterrupt:
+        return EXIT_INT
+
+
+# --------------------------------------------------------------------------------------------
+# teleop run
+# --------------------------------------------------------------------------------------------
+
+class Child:
+    def __init__(self, name: str, argv: list[str], log_dir: Path) -> None:
+        self.name = name
+        self.ready = log_dir / f"{name}.ready"
+        self.log_path = log_dir / f"{name}.log"
+        self.log = self.log_path.open("wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", *argv, "--ready-file", str(self.ready)],
+            stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.STDOUT, env=env,
+            start_new_session=True)  # our Ctrl-C is handled here, not delivered to children
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    def tail(self, lines: int = 6) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        keep = [t for t in text if "pybullet build time" not in t]
+        return "\n".join(keep[-lines:])
+
+    def terminate(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+
+    def close(self) -> None:
+        self.log.close()
+
+
+def stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
+    for c in children:
+        c.terminate()
+    deadline = time.monotonic() + grace_s
+    for c in children:
+        left = max(0.0, deadline - time.monotonic())
+        try:
+            c.proc.wait(left)
+        except subprocess.TimeoutExpired:
+            c.kill()
+            c.proc.wait(2.0)
+    for c in children:
+        c.close()
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from teleop.collect import Collector
+    from teleop.link import free_port, open_session, wait_ready_file
+
+    plan = load_plan(a)
+    run_id = f"r{int(time.time())}-{secrets.token_hex(3)}"
+    token = secrets.token_hex(16)
+    listen = a.listen[0] if a.listen else f"tcp/127.0.0.1:{free_port()}"
+    work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
+    tok_file = work / "token"
+    tok_file.write_text(token)
+    os.chmod(tok_file, 0o600)
+    common = ["--run-id", run_id, "--token-file", str(tok_file), "--quiet"]
+    if a.allow_uncertified:
+        common.append("--allow-uncertified")
+    scen = scenario_args_of(a)
+    children: list[Child] = []
+    interrupted = threading.Event()
+    old = signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
+    t_start = time.monotonic()
+    try:
+        children.append(Child("netem", ["netem", *scen, "--listen", listen, *common], work))
+        _wait_ready(children[0], wait_ready_file)
+        with open_session([], [listen], mode="client") as ses:
+            col = Collector(ses, run_id, token, plan)
+            try:
+                for role in ("master", "slave"):
+                    children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
+                                                 *common], work))
+                status = _supervise(children, col, plan, interrupted, quiet=a.quiet)
+                if status != EXIT_OK:
+                    return status
+                col.wait_final(timeout_s=10.0)
+            finally:
+                col.close()
+        wall = time.monotonic() - t_start
+        summary = col.summary(wall_time_s=wall)
+    except KeyboardInterrupt:
+        print("teleop: interrupted; stopping the processes", file=sys.stderr)
+        return EXIT_INT
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        stop_children(children)
+    if a.summary_json:
+        Path(a.summary_json).write_text(json.dumps(summary, indent=2))
+    if not a.quiet:
+        from teleop.report import print_summary
+
+        print_summary(summary)
+    if not summary.get("complete", True):
+        return EXIT_PEER
+    return EXIT_OK
+
+
+def _wait_ready(c: Child, wait_ready_file: Any) -> None:
+    try:
+        wait_ready_file(c.ready, CHILD_READY_TIMEOUT_S, alive=c.proc)
+    except (RuntimeError, TimeoutError) as e:
+        raise PeerLost(f"{c.name} did not start: {e}\n{c.tail()}") from None
+
+
+def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threading.Event, *,
+               quiet: bool) -> int:
+    """Wait for the sites to finish; stop everything when one crashes or the user interrupts."""
+    from teleop.report import Progress
+
+    total = plan.scenario.s.run.n_ticks
+    prog = Progress(total, enabled=not quiet and sys.stderr.isatty())
+    try:
+        while True:
+            if interrupted.is_set():
+                print("teleop: terminated; stopping the processes", file=sys.stderr)
+                return EXIT_INT
+            done = [c for c in children if c.poll() is not None]
+            for c in done:
+                rc = c.poll()
+                if rc != 0:
+                    tail = c.tail()
+                    print(f"teleop: {c.name} exited with {rc}; stopping the others"
+                          + (f"\n{tail}" if tail else ""), file=sys.stderr)
+                    return EXIT_PEER
+            sites = [c for c in children if c.name in ("master", "slave")]
+            if all(c.poll() == 0 for c in sites):
+                return EXIT_OK
+            prog.update(col.progress())
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        print("teleop: interrupted; stopping the processes", file=sys.stderr)
+        return EXIT_INT
+    finally:
+        prog.close()
+
+
+def cmd_forward(module: str) -> Callable[[argparse.Namespace], int]:
+    def run(a: argparse.Namespace) -> int:
+        os.execv(sys.executable, [sys.executable, "-m", module, *a.rest])
+
+    return run
+
+
+def register(sub: Any) -> None:
+    r = sub.add_parser("run", help="run the three-process testbed on this host")
+    add_scenario_args(r)
+    r.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="where the middleman listens (default a free loopback port)")
+    r.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(fn=cmd_run)
+    for name, module in (("netem", "netem"), ("master", "master_site"), ("slave", "slave_site")):
+        f = sub.add_parser(name, help=f"run the {name} process by hand (python -m {module})",
+                           add_help=False)
+        f.add_argument("rest", nargs=argparse.REMAINDER)
+        f.set_defaults(fn=cmd_forward(module))

@@ -1,0 +1,264 @@
+"""The tick loop both site processes run: a SiteEngine behind a Zenoh link.
+
+Per tick k (THEORY.md, "what the continuous-time theory leaves out"):
+  1. take every sample delivered so far; the newest by sequence number that is due is in use
+     (lockstep: due means its release tick <= k; wall: it has arrived). An older one arriving
+     after a newer one is discarded, so the send time in use never goes backwards;
+  2. step the controller, apply the torque, step physics (SiteEngine.tick);
+  3. publish the own sample stamped t_k (the state the controller used) to the middleman;
+  4. every ``TELE_BATCH`` ticks, publish the telemetry batch, undelayed, on ``tele/<site>``.
+
+Lockstep (deterministic): tick k runs only when the middleman has said that the inbound stream is
+complete up to k (its ``horizon``: every sample with release tick <= horizon has been delivered,
+lost ones included). A channel whose delay is at least m ticks lets a site run m ticks ahead of
+the other (conservative parallel simulation) with the same result as one round per tick.
+Wall: absolute deadlines at ``t0 + k dt`` (Pacer); the age at use is measured on the real clock.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from teleop import link, wire
+from teleop.clock import Pacer
+from teleop.control.base import Remote
+from teleop.engine import Agent, ReleaseBuffer, SiteEngine
+from teleop.errors import PeerLost, TeleopError
+from teleop.plan import Plan
+from teleop.robot import Robot
+from teleop.telemetry import encode_tele
+from teleop.theory.gains import Site, other
+
+TELE_BATCH = 100  # ticks per telemetry batch
+START_TIMEOUT_S = 60.0  # waiting for the middleman's start
+STALL_TIMEOUT_S = 10.0  # lockstep: no progress from the inbound stream for this long -> lost
+HELLO_EVERY_S = 0.1
+
+AgentFactory = Callable[[Plan, Robot], Agent]
+
+
+@dataclass
+class SiteOptions:
+    role: Site
+    run_id: str
+    token: str
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    gui: bool = False
+    ready_file: str | None = None
+    lease_ms: int | None = 1000
+    quiet: bool = False
+
+
+def _direction_in(role: Site) -> str:
+    return "slave_to_master" if role == "master" else "master_to_slave"
+
+
+def _direction_out(role: Site) -> str:
+    return "master_to_slave" if role == "master" else "slave_to_master"
+
+
+def log(opts: SiteOptions, msg: str) -> None:
+    if not opts.quiet:
+        print(f"[{opts.role}] {msg}", file=sys.stderr, flush=True)
+
+
+def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
+             stop: threading.Event | None = None) -> int:
+    """Run one site to the end of the run. Returns 0, or raises PeerLost / TeleopError."""
+    stop = stop or threading.Event()
+    sc = plan.scenario.s
+    role = opts.role
+    keys = link.Keys(opts.run_id)
+    dt = plan.dt_s
+    mode: link.Mode = "client" if opts.connect else "peer"
+    with link.open_session(opts.listen, opts.connect, mode=mode, lease_ms=opts.lease_ms) as ses, \
+            Robot(sc.robot.urdf, gui=opts.gui, time_step_s=dt / sc.run.physics_substeps) as rb:
+        agent = make_agent(plan, rb)
+        closers: list[Any] = []
+        try:
+            rx = link.Mailbox(ses, keys.rx(_direction_in(role)))
+            closers.append(rx)
+            ctl = link.Mailbox(ses, keys.start)
+            closers.append(ctl)
+            stopbox = link.Mailbox(ses, keys.stop)
+            closers.append(stopbox)
+            watch = link.PeerWatch(ses, keys.alive_any)
+            closers.append(watch)
+            tx = link.Publisher(ses, keys.tx(_direction_out(role)))
+            closers.append(tx)
+            tele = link.Publisher(ses, keys.tele(role), priority=link.PRIORITY_TELEMETRY,
+                                  express=False)
+            closers.append(tele)
+            hello = link.Publisher(ses, keys.hello(role), priority=link.PRIORITY_CONTROL)
+            closers.append(hello)
+            token = link.Token(ses, keys.alive(role))
+            closers.append(token)
+            if opts.ready_file:
+                link.write_ready_file(opts.ready_file, {"role": role, "pid": os.getpid()})
+            start = _wait_start(opts, hello, ctl, stopbox, stop)
+            if start is None:
+                return 130
+            offset = _clock_offset(opts, ses, keys)
+            return _loop(plan, opts, rb, agent, start, offset, rx, stopbox, watch, tx, tele, stop)
+        finally:
+            for c in reversed(closers):
+                c.close()
+
+
+def _wait_start(opts: SiteOptions, hello: link.Publisher, ctl: link.Mailbox,
+                stopbox: link.Mailbox, stop: threading.Event) -> wire.Start | None:
+    """Say hello until the middleman announces the start."""
+    msg = wire.encode_hello(run=opts.run_id, token=opts.token, role=opts.role, pid=os.getpid(),
+                            host=socket.gethostname())
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if stop.is_set():
+            return None
+        hello.put(msg)
+        if ctl.wait(HELLO_EVERY_S):
+            for raw in ctl.drain():
+                m = wire.decode_control(raw, run=opts.run_id, token=opts.token)
+                if isinstance(m, wire.Start):
+                    return m
+        if len(stopbox):
+            raise PeerLost("the run was stopped before it started")
+    raise PeerLost(f"no start from the middleman within {START_TIMEOUT_S:.0f} s "
+                   f"(is `teleop netem` running and reachable at {opts.connect or opts.listen}?)")
+
+
+def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> int:
+    """Offset of the middleman's monotonic clock from ours (0 on one host, measured anyway)."""
+    try:
+        off = link.measure_clock_offset(ses, keys, run=opts.run_id, token=opts.token, n=8)
+    except TimeoutError:
+        log(opts, "clock sync: no reply; assuming a shared clock (same host)")
+        return 0
+    log(opts, f"clock offset to the middleman {off.offset_ns / 1e6:+.3f} ms "
+              f"(+- {off.rtt_ns / 2e6:.3f} ms, best of {off.samples} round trips)")
+    return off.offset_ns
+
+
+def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.Start,
+          offset_ns: int, rx: link.Mailbox, stopbox: link.Mailbox, watch: link.PeerWatch,
+          tx: link.Publisher, tele: link.Publisher, stop: threading.Event) -> int:
+    role = opts.role
+    dt = plan.dt_s
+    N = start.n_ticks
+    lockstep = start.clock == "lockstep"
+    eng = SiteEngine(plan, role, rb, agent, TELE_BATCH)
+    inbox = ReleaseBuffer(eng.initial_remote())
+    rejects: Counter[str] = Counter()
+    n = plan.n
+    src = other(role)
+    run, tok = opts.run_id, opts.token
+    horizon = start.min_ticks.get(_direction_in(role), 1) - 1
+    t0_local_ns = start.t0_ns - offset_ns
+    pacer = None if lockstep else Pacer(t0_local_ns, dt)
+    peer_keys = [link.Keys(run).alive(r) for r in ("netem", src)]
+    wall0 = time.monotonic()
+    periods: list[float] = []
+
+    def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
+        nonlocal horizon
+        for raw in msgs:
+            d = wire.decode_deliver(raw, run=run, token=tok, n=n, src=src, now_s=now_s)
+            if isinstance(d, wire.Reject):
+                rejects[d.reason] += 1
+                continue
+            for it in d.items:
+                s = it.sample
+                if isinstance(s, wire.Reject):
+                    rejects[s.reason] += 1
+                    continue
+                rt = it.release_tick if (lockstep and it.release_tick is not None) else -1
+                inbox.add(rt, s.seq, s.t, Remote(np.asarray(s.q), np.asarray(s.qd)))
+            if d.horizon is not None and d.horizon > horizon:
+                horizon = d.horizon
+
+    k = 0
+    status = 0
+    try:
+        for k in range(N):
+            if stop.is_set() or len(stopbox):
+                log(opts, f"stopped at tick {k}")
+                status = 130 if stop.is_set() else 3
+                break
+            period = 0.0
+            t_now = None
+            if lockstep:
+                last = time.monotonic()
+                while horizon < k:
+                    if rx.wait(0.2):
+                        take_deliveries(rx.drain(), None)
+                        last = time.monotonic()
+                        continue
+                    if stop.is_set() or len(stopbox):
+                        break
+                    lost = [key.rsplit("/", 1)[-1] for key in peer_keys if key in watch.lost]
+                    if lost:
+                        raise PeerLost(f"{role}: lost {', '.join(lost)} at tick {k}")
+                    if time.monotonic() - last > STALL_TIMEOUT_S:
+                        raise PeerLost(f"{role}: no data from the middleman for "
+                                       f"{STALL_TIMEOUT_S:.0f} s at tick {k}")
+                if horizon < k:
+                    continue
+            else:
+                assert pacer is not None
+                start_ns, period = pacer.wait(k)
+                t_now = (start_ns - t0_local_ns) / 1e9
+                take_deliveries(rx.drain(), t_now)
+                periods.append(period)
+            held = inbox.take(k)
+            out = eng.tick(k, held, period_s=period, t_now_s=t_now)
+            tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
+                                             q=out.q, qd=out.qd))
+            if pacer is not None:
+                eng.buf.cols["overrun"][eng.buf.i - 1] = pacer.done(k)
+            if eng.buf.full:
+                tr = eng.buf.flush()
+                if tr is not None:
+                    tele.put(encode_tele(run=run, token=tok, site=role, trace=tr))
+        else:
+            k = N
+    finally:
+        tr = eng.buf.flush()
+        if tr is not None:
+            tele.put(encode_tele(run=run, token=tok, site=role, trace=tr))
+        rejects["stale_seq"] += inbox.discarded
+        wall = time.monotonic() - wall0
+        per = np.asarray(periods[1:]) if len(periods) > 1 else np.zeros(0)
+        final = {
+            "ticks": int(k), "complete": k >= N, "wall_time_s": wall,
+            "counts": dict(eng.counts), "rejected": dict(rejects),
+            "period_p50_s": float(np.percentile(per, 50)) if len(per) else None,
+            "period_p99_s": float(np.percentile(per, 99)) if len(per) else None,
+            "period_p999_s": float(np.percentile(per, 99.9)) if len(per) else None,
+            "deadline_miss_fraction": (pacer.overruns / max(1, k)) if pacer else 0.0,
+            "overruns": pacer.overruns if pacer else 0,
+            "used_samples": inbox.used,
+        }
+        tele.put(encode_tele(run=run, token=tok, site=role, final=final))
+    if status == 0:
+        log(opts, f"done: {k} ticks in {time.monotonic() - wall0:.2f} s")
+    return status
+
+
+def run_site_main(role: Site, argv: list[str] | None, make_agent: AgentFactory) -> int:
+    """The shared ``__main__`` of master_site and slave_site."""
+    from teleop.cli import site_main
+
+    return site_main(role, argv, make_agent)
+
+
+__all__ = ["SiteOptions", "run_site", "run_site_main", "TeleopError"]
