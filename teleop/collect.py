@@ -3,6 +3,8 @@ and joins master and slave by tick into the view the summary and the recording a
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -16,9 +18,21 @@ DIRS = ("master_to_slave", "slave_to_master")
 
 
 class Collector:
-    def __init__(self, session: Any, run_id: str, token: str, plan: Plan) -> None:
+    """An observer of a run. It says hello (role ``observer-<name>``) until the middleman
+    announces the start; a middleman started with ``--observers 1`` waits for it, so no
+    telemetry is published before these subscriptions exist."""
+
+    def __init__(self, session: Any, run_id: str, token: str, plan: Plan,
+                 name: str = "launcher") -> None:
         self.run, self.token, self.plan = run_id, token, plan
         keys = link.Keys(run_id)
+        self.role = f"observer-{name}"
+        self.pub_hello = link.Publisher(session, keys.hello(self.role),
+                                        priority=link.PRIORITY_CONTROL)
+        self.startbox = link.Mailbox(session, keys.start)
+        self.started = False
+        self._hello = wire.encode_hello(run=run_id, token=token, role=self.role,
+                                        pid=os.getpid(), host=socket.gethostname())
         self.tele = {s: link.Mailbox(session, keys.tele(s), maxlen=None)
                      for s in ("master", "slave")}
         self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRS}
@@ -48,7 +62,19 @@ class Collector:
                 elif isinstance(m, wire.NetRecords):
                     self.netrecs[d].append(m)
 
+    def greet(self) -> bool:
+        """Say hello until the start is seen; True once the run has started."""
+        if not self.started:
+            for raw in self.startbox.drain():
+                if isinstance(wire.decode_control(raw, run=self.run, token=self.token),
+                              wire.Start):
+                    self.started = True
+            if not self.started:
+                self.pub_hello.put(self._hello)
+        return self.started
+
     def progress(self) -> int:
+        self.greet()
         self.poll()
         return min(self.last_tick.values()) + 1
 
@@ -72,8 +98,9 @@ class Collector:
         return build_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
 
     def close(self) -> None:
-        for box in (*self.tele.values(), *self.net.values()):
+        for box in (*self.tele.values(), *self.net.values(), self.startbox):
             box.close()
+        self.pub_hello.close()
 
 
 def _network(direction: str, sender_final: dict[str, Any], receiver_final: dict[str, Any],
@@ -113,7 +140,7 @@ def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]]
         f = finals.get(s, {})
         timing[s] = {k: f.get(k) for k in ("period_p50_s", "period_p99_s", "period_p999_s",
                                             "deadline_miss_fraction", "overruns",
-                                            "wall_time_s")}
+                                            "wall_time_s", "lockstep_wait_s", "ticks")}
     out = summarize(view, plan, network=network, timing=timing)
     out["complete"] = bool(fm.get("complete")) and bool(fs.get("complete")) \
         and view.missing_ticks == 0

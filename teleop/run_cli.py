@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,6 +28,7 @@ from teleop.errors import ConfigError, PeerLost, TeleopError
 EXIT_OK, EXIT_FAIL, EXIT_CONFIG, EXIT_PEER, EXIT_INT = 0, 1, 2, 3, 130
 CHILD_READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.5
+SWITCH_INTERVAL_S = 1e-4
 
 
 # --------------------------------------------------------------------------------------------
@@ -122,6 +124,9 @@ def site_main(role: str, argv: list[str] | None,
     p.add_argument("--gui", action="store_true", help="open a PyBullet window (needs a display)")
     a = p.parse_args(argv)
     stop = install_signal_handlers()
+    # Zenoh delivers on its own threads, which need the GIL: with the default 5 ms switch
+    # interval an arriving sample can wait that long behind a computing control loop.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         plan = load_plan(a)
         listen = a.listen or []
@@ -211,7 +216,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
     t_start = time.monotonic()
     try:
-        children.append(Child("netem", ["netem", *scen, "--listen", listen, *common], work))
+        children.append(Child("netem", ["netem", *scen, "--listen", listen, "--observers", "1",
+                                        *common], work))
         _wait_ready(children[0], wait_ready_file)
         with open_session([], [listen], mode="client") as ses:
             col = Collector(ses, run_id, token, plan)
@@ -233,6 +239,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
         stop_children(children)
+        if not failed_keep_logs(children, work):
+            shutil.rmtree(work, ignore_errors=True)
     if a.summary_json:
         Path(a.summary_json).write_text(json.dumps(summary, indent=2))
     if not a.quiet:
@@ -242,6 +250,14 @@ def cmd_run(a: argparse.Namespace) -> int:
     if not summary.get("complete", True):
         return EXIT_PEER
     return EXIT_OK
+
+
+def failed_keep_logs(children: list[Child], work: Path) -> bool:
+    """Keep the work folder (children's logs) when a child failed, and say where it is."""
+    bad = [c.name for c in children if c.proc.returncode not in (0, None, -signal.SIGTERM)]
+    if bad:
+        print(f"teleop: logs of {', '.join(bad)} kept in {work}", file=sys.stderr)
+    return bool(bad)
 
 
 def _wait_ready(c: Child, wait_ready_file: Any) -> None:

@@ -168,9 +168,11 @@ class LoadedScenario:
         self.s = scenario
         self.text = text
         self.path = path
-        # cross-field network checks need the clock and the control period
-        for d in ("master_to_slave", "slave_to_master"):
-            self.s.network.channel(d, clock=self.s.run.clock, dt_s=self.s.run.dt_s)
+        # cross-field network checks need the clock and the control period; a trace path is
+        # relative to the scenario's folder
+        self.channels = self.s.network.channels(
+            clock=self.s.run.clock, dt_s=self.s.run.dt_s,
+            base_dir=path.parent if path is not None else None)
 
     @property
     def name(self) -> str:

@@ -168,6 +168,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     peer_keys = [link.Keys(run).alive(r) for r in ("netem", src)]
     wall0 = time.monotonic()
     periods: list[float] = []
+    wait_s = 0.0  # lockstep: blocked on the inbound horizon
 
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
         nonlocal horizon
@@ -198,6 +199,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             t_now = None
             if lockstep:
                 last = time.monotonic()
+                t_wait0 = time.perf_counter()
                 while horizon < k:
                     if rx.wait(0.2):
                         take_deliveries(rx.drain(), None)
@@ -211,6 +213,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                     if time.monotonic() - last > STALL_TIMEOUT_S:
                         raise PeerLost(f"{role}: no data from the middleman for "
                                        f"{STALL_TIMEOUT_S:.0f} s at tick {k}")
+                wait_s += time.perf_counter() - t_wait0
                 if horizon < k:
                     continue
             else:
@@ -247,6 +250,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "deadline_miss_fraction": (pacer.overruns / max(1, k)) if pacer else 0.0,
             "overruns": pacer.overruns if pacer else 0,
             "used_samples": inbox.used,
+            "lockstep_wait_s": wait_s,
         }
         tele.put(encode_tele(run=run, token=tok, site=role, final=final))
     if status == 0:

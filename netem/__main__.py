@@ -1,0 +1,64 @@
+"""``python -m netem SCENARIO.toml --listen tcp/127.0.0.1:7447 --run-id R --token-file F``:
+the middleman process.
+
+It opens the hub session (Zenoh ``router`` mode: the sites connect to it as clients), resolves
+both directions' channels from the scenario's ``[network]`` table, and runs
+``netem.middleman.run_middleman``. Exit codes: 0 ok, 2 scenario or command-line error, 3 peer lost,
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from netem.middleman import run_middleman
+from teleop import link
+from teleop.errors import TeleopError
+from teleop.run_cli import add_network_args, add_scenario_args, overrides_of, token_of
+from teleop.scenario import load_scenario
+
+log = logging.getLogger("netem")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from teleop.cli import _Parser
+
+    ap = _Parser(prog="python -m netem", description="the netem-style middleman")
+    add_scenario_args(ap)
+    add_network_args(ap, listen_default="tcp/127.0.0.1:7447")
+    ap.add_argument("--observers", type=int, default=0,
+                    help="observers (telemetry collectors) to wait for before the start")
+    ap.add_argument("--hello-timeout-s", type=float, default=60.0)
+    ap.add_argument("--lease-ms", type=int, default=1000)
+    ap.add_argument("--spin-us", type=float, default=200.0,
+                    help="wall: busy-wait before each release")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="netem %(levelname)s %(message)s", stream=sys.stderr)
+    stop = link.install_signal_handlers()
+    try:
+        ls = load_scenario(args.scenario, overrides_of(args))
+        run = ls.s.run
+        specs = ls.s.network.channels(clock=run.clock, dt_s=run.dt_s,
+                                      base_dir=ls.path.parent if ls.path else None)
+        listen = args.listen if args.listen is not None else ["tcp/127.0.0.1:7447"]
+        with link.open_session(listen, args.connect or [], mode="router",
+                               lease_ms=args.lease_ms) as session:
+            return run_middleman(
+                specs["master_to_slave"], specs["slave_to_master"],
+                keys=link.Keys(args.run_id), session=session, run_id=args.run_id,
+                token=token_of(args), seed=run.seed, clock=run.clock, dt_s=run.dt_s,
+                n_ticks=run.n_ticks, ready_file=args.ready_file, stop_flag=stop,
+                hello_timeout_s=args.hello_timeout_s, spin_s=args.spin_us * 1e-6,
+                observers=args.observers)
+    except TeleopError as exc:
+        print(f"netem: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

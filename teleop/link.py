@@ -1,0 +1,594 @@
+"""Zenoh plumbing: sessions, key expressions, publishers, mailboxes, liveliness, clock sync.
+
+The only module of the shared package that imports zenoh. Topology (FACTS): a star around the
+middleman. The middleman opens its session in `router` mode and listens; every other process
+connects to it in `client` mode (a router forwards between its clients; two *peers* behind a
+router do not reach each other, because a router never routes between peers of one subsystem
+and, with gossip off, the peers never learn of each other). Two processes that only talk to each
+other (tests) can both be peers, one listening and one connecting. Multicast scouting and gossip
+are always off; endpoints are explicit. A listen endpoint may use port 0: `bound_endpoints()`
+reads the actual port back from the session's admin space.
+
+Shutdown rules this module follows (FACTS): every subscriber, queryable and token is undeclared
+by its owner's `close()` (idempotent, never raises), sessions are closed by `open_session`'s
+context manager, and processes are spawned, never forked after `zenoh.open`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, Final, Literal
+
+import zenoh
+
+from teleop import wire
+from teleop.errors import ConfigError
+
+Mode = Literal["peer", "client", "router"]
+PriorityName = Literal[
+    "real_time",
+    "interactive_high",
+    "interactive_low",
+    "data_high",
+    "data",
+    "data_low",
+    "background",
+]
+_PRIORITY: Final[dict[str, Any]] = {
+    "real_time": zenoh.Priority.REAL_TIME,
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data_high": zenoh.Priority.DATA_HIGH,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
+    "background": zenoh.Priority.BACKGROUND,
+}
+# What each stream uses. Zenoh keeps order only within one priority: every key is published at
+# one priority, so each stream stays ordered.
+PRIORITY_SAMPLES: Final[PriorityName] = "real_time"
+PRIORITY_CONTROL: Final[PriorityName] = "interactive_high"
+PRIORITY_TELEMETRY: Final[PriorityName] = "data_low"
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+
+
+# ------------------------------------------------------------------------------------------------
+# sessions
+
+
+def session_config(
+    listen: Sequence[str],
+    connect: Sequence[str],
+    *,
+    mode: Mode = "peer",
+    lease_ms: int | None = None,
+) -> Any:
+    """A zenoh.Config with explicit endpoints, multicast scouting and gossip off.
+
+    `lease_ms`: the link lease (how long a silent peer stays alive; zenoh's default is 10 s, FACTS:
+    1000 on both sides detects a stopped peer in ~0.75 s). None keeps zenoh's default.
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode {mode!r}: expected peer, client or router")
+    conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(mode))
+        # Always set listen explicitly: a peer's default is tcp/[::]:0 on every interface.
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        # Read-only admin space: lets bound_endpoints() read back a port-0 listener.
+        conf.insert_json5("adminspace/enabled", "true")
+        if lease_ms is not None:
+            conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    except zenoh.ZError as exc:
+        raise ConfigError(
+            f"bad zenoh endpoint in listen={listen} connect={connect}: {exc}"
+        ) from exc
+    return conf
+
+
+@contextlib.contextmanager
+def open_session(
+    listen: Sequence[str],
+    connect: Sequence[str],
+    *,
+    mode: Mode = "peer",
+    lease_ms: int | None = None,
+) -> Iterator[Any]:
+    """Open a Zenoh session (see the module docstring for the topology); closed on exit."""
+    conf = session_config(listen, connect, mode=mode, lease_ms=lease_ms)
+    try:
+        session: Any = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(
+            f"cannot open a zenoh {mode} session (listen={list(listen)}, "
+            f"connect={list(connect)}): {exc}"
+        ) from exc
+    try:
+        yield session
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()
+
+
+def bound_endpoints(session: Any, *, timeout_s: float = 2.0) -> list[str]:
+    """The endpoints the session actually listens on (a port-0 listener shows its real port)."""
+    zid = str(session.zid())
+    for reply in session.get(f"@/{zid}/*", timeout=timeout_s):
+        ok = reply.ok
+        if ok is None:
+            continue
+        try:
+            info = json.loads(ok.payload.to_bytes())
+        except ValueError:
+            continue
+        if isinstance(info, dict) and isinstance(info.get("locators"), list):
+            return [str(x) for x in info["locators"]]
+    return []
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (prefer port 0 + bound_endpoints where possible)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+# ------------------------------------------------------------------------------------------------
+# key expressions
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one run, all under `teleop/<run_id>/`."""
+
+    run_id: str
+    prefix: str = field(init=False)
+    m2s_tx: str = field(init=False)  # master -> netem
+    m2s_rx: str = field(init=False)  # netem -> slave
+    s2m_tx: str = field(init=False)  # slave -> netem
+    s2m_rx: str = field(init=False)  # netem -> master
+    tele_master: str = field(init=False)  # undelayed telemetry batches (never read by a controller)
+    tele_slave: str = field(init=False)
+    net_m2s: str = field(init=False)  # middleman per-message record batches and final stats
+    net_s2m: str = field(init=False)
+    hello_any: str = field(init=False)  # ctl/hello/<role>
+    start: str = field(init=False)
+    stop: str = field(init=False)
+    sync: str = field(init=False)  # queryable: clock offset
+    alive_any: str = field(init=False)  # liveliness tokens alive/<role>
+
+    def __post_init__(self) -> None:
+        if not _RUN_ID.match(self.run_id):
+            raise ConfigError(
+                f"run id {self.run_id!r}: use 1-128 letters, digits, '_', '-' or '.' "
+                "(it becomes a Zenoh key chunk)"
+            )
+        p = f"teleop/{self.run_id}"
+        values = {
+            "prefix": p,
+            "m2s_tx": f"{p}/m2s/tx",
+            "m2s_rx": f"{p}/m2s/rx",
+            "s2m_tx": f"{p}/s2m/tx",
+            "s2m_rx": f"{p}/s2m/rx",
+            "tele_master": f"{p}/tele/master",
+            "tele_slave": f"{p}/tele/slave",
+            "net_m2s": f"{p}/net/m2s",
+            "net_s2m": f"{p}/net/s2m",
+            "hello_any": f"{p}/ctl/hello/*",
+            "start": f"{p}/ctl/start",
+            "stop": f"{p}/ctl/stop",
+            "sync": f"{p}/ctl/sync",
+            "alive_any": f"{p}/alive/*",
+        }
+        for k, v in values.items():
+            object.__setattr__(self, k, v)
+
+    def hello(self, role: str) -> str:
+        return f"{self.prefix}/ctl/hello/{_chunk(role)}"
+
+    def alive(self, role: str) -> str:
+        return f"{self.prefix}/alive/{_chunk(role)}"
+
+    def tele(self, role: str) -> str:
+        return f"{self.prefix}/tele/{_chunk(role)}"
+
+    def tx(self, direction: str) -> str:
+        """Where the sending site publishes (`master_to_slave` -> m2s/tx)."""
+        return self.m2s_tx if _short(direction) == "m2s" else self.s2m_tx
+
+    def rx(self, direction: str) -> str:
+        """Where the middleman delivers (`master_to_slave` -> m2s/rx, read by the slave)."""
+        return self.m2s_rx if _short(direction) == "m2s" else self.s2m_rx
+
+    def net(self, direction: str) -> str:
+        return self.net_m2s if _short(direction) == "m2s" else self.net_s2m
+
+
+def _chunk(name: str) -> str:
+    if not _RUN_ID.match(name):
+        raise ConfigError(f"{name!r} cannot be a Zenoh key chunk")
+    return name
+
+
+def _short(direction: str) -> str:
+    if direction in ("master_to_slave", "m2s"):
+        return "m2s"
+    if direction in ("slave_to_master", "s2m"):
+        return "s2m"
+    raise ValueError(f"unknown direction {direction!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# publishing and receiving
+
+
+class Publisher:
+    """A declared publisher: reliable, `CongestionControl.BLOCK` (FACTS: DROP loses messages at
+    1 kHz under load), `express` (no batching delay) and a fixed priority per stream."""
+
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        *,
+        priority: PriorityName = PRIORITY_SAMPLES,
+        express: bool = True,
+    ) -> None:
+        self.key = key
+        self._pub: Any = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=_PRIORITY[priority],
+            express=express,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._lock = threading.Lock()
+        self._closed = False
+        self.sent = 0
+
+    def put(self, payload: bytes) -> None:
+        if self._closed:
+            raise RuntimeError(f"publisher {self.key} is closed")
+        self._pub.put(payload)
+        self.sent += 1
+
+    def matching(self) -> bool:
+        """Whether a subscriber for this key is known (a put would reach someone)."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matching(self, timeout: float, *, poll_s: float = 0.001) -> bool:
+        """Block until a matching subscriber is known (True) or the timeout passes (False)."""
+        deadline = time.monotonic() + timeout
+        while not self.matching():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(poll_s)
+        return True
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        with contextlib.suppress(Exception):
+            self._pub.undeclare()
+
+    def __enter__(self) -> Publisher:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class Mailbox:
+    """A subscriber whose callback queues payload bytes for a loop that drains without blocking.
+
+    `drain()` / `pop()` never block (the fixed-rate wall loop); `wait(timeout)` / `get(timeout)`
+    block for lockstep. `wakeup`, when given, is set on every arrival so that one thread can wait
+    for several mailboxes at once. The queue is bounded (`maxlen`); what overflows drops the
+    oldest payload and is counted in `dropped`. `close()` undeclares the subscriber (a callback
+    subscriber left declared hangs interpreter exit) and wakes every waiter; it never raises.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        *,
+        maxlen: int | None = 100_000,
+        wakeup: threading.Event | None = None,
+    ) -> None:
+        self.key = key
+        self._q: deque[bytes] = deque(maxlen=maxlen)
+        self._cond = threading.Condition()
+        self._wakeup = wakeup
+        self._closed = False
+        self.received = 0
+        self.dropped = 0
+        self._sub: Any = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        payload = sample.payload.to_bytes()
+        with self._cond:
+            if self._closed:
+                return
+            if self._q.maxlen is not None and len(self._q) == self._q.maxlen:
+                self.dropped += 1
+            self._q.append(payload)
+            self.received += 1
+            self._cond.notify_all()
+        if self._wakeup is not None:
+            self._wakeup.set()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def pop(self) -> bytes | None:
+        with self._cond:
+            return self._q.popleft() if self._q else None
+
+    def drain(self) -> list[bytes]:
+        with self._cond:
+            out = list(self._q)
+            self._q.clear()
+        return out
+
+    def wait(self, timeout: float) -> bool:
+        """Block until a payload is queued (True), or the timeout passes / close (False)."""
+        with self._cond:
+            if not self._q and not self._closed:
+                self._cond.wait_for(lambda: bool(self._q) or self._closed, timeout)
+            return bool(self._q)
+
+    def get(self, timeout: float) -> bytes | None:
+        """The next payload, waiting at most `timeout` seconds."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not self._q and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            return self._q.popleft() if self._q else None
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+    def __enter__(self) -> Mailbox:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# liveliness
+
+
+class Token:
+    """A liveliness token (`Keys.alive(role)`): gone when closed or when the process dies."""
+
+    def __init__(self, session: Any, key: str) -> None:
+        self.key = key
+        self._tok: Any = session.liveliness().declare_token(key)
+        self._closed = False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._tok.undeclare()
+
+
+class PeerWatch:
+    """Tracks which liveliness tokens under `key_expr` are alive (tokens present at declaration
+    included). `alive` holds full keys; `lost` the keys that were seen and then disappeared."""
+
+    def __init__(
+        self, session: Any, key_expr: str, *, wakeup: threading.Event | None = None
+    ) -> None:
+        self._cond = threading.Condition()
+        self.alive: set[str] = set()
+        self.seen: set[str] = set()
+        self.lost: set[str] = set()
+        self._wakeup = wakeup
+        self._closed = False
+        self._sub: Any = session.liveliness().declare_subscriber(
+            key_expr, self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(key)
+                self.seen.add(key)
+                self.lost.discard(key)
+            else:
+                if key in self.alive:
+                    self.lost.add(key)
+                self.alive.discard(key)
+            self._cond.notify_all()
+        if self._wakeup is not None:
+            self._wakeup.set()
+
+    def is_alive(self, key: str) -> bool:
+        with self._cond:
+            return key in self.alive
+
+    def wait_alive(self, keys: Iterable[str], timeout: float) -> bool:
+        """Block until every key is alive (True) or the timeout passes (False)."""
+        want = set(keys)
+        with self._cond:
+            return self._cond.wait_for(lambda: want <= self.alive or self._closed, timeout) and (
+                want <= self.alive
+            )
+
+    def wait_gone(self, key: str, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: key not in self.alive, timeout)
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+
+# ------------------------------------------------------------------------------------------------
+# clock sync (ctl/sync)
+
+
+class SyncServer:
+    """Answers clock-sync pings on `Keys.sync` with this host's `time.monotonic_ns()`."""
+
+    def __init__(self, session: Any, keys: Keys, *, run: str, token: str) -> None:
+        self._key = keys.sync
+        self._run = run
+        self._token = token
+        self._closed = False
+        self.served = 0
+        self._q: Any = session.declare_queryable(keys.sync, self._on_query)
+
+    def _on_query(self, query: Any) -> None:
+        t_server = time.monotonic_ns()
+        payload = query.payload
+        msg = wire.decode_control(
+            b"" if payload is None else payload.to_bytes(), run=self._run, token=self._token
+        )
+        if not isinstance(msg, wire.Ping):
+            return
+        with contextlib.suppress(Exception):
+            query.reply(
+                self._key,
+                wire.encode_pong(
+                    run=self._run,
+                    token=self._token,
+                    t_client_ns=msg.t_client_ns,
+                    t_server_ns=t_server,
+                ),
+            )
+            self.served += 1
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._q.undeclare()
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """`server_ns ~= client_ns + offset_ns`, from the exchange with the smallest round trip."""
+
+    offset_ns: int
+    rtt_ns: int
+    samples: int
+
+
+def measure_clock_offset(
+    session: Any, keys: Keys, *, run: str, token: str, n: int = 16, timeout_s: float = 1.0
+) -> ClockOffset:
+    """Ping the SyncServer `n` times; raise TimeoutError if no pong came back at all."""
+    best: tuple[int, int] | None = None
+    got = 0
+    for _ in range(n):
+        t1 = time.monotonic_ns()
+        ping = wire.encode_ping(run=run, token=token, t_client_ns=t1)
+        for reply in session.get(keys.sync, payload=ping, timeout=timeout_s):
+            t2 = time.monotonic_ns()
+            ok = reply.ok
+            if ok is None:
+                continue
+            msg = wire.decode_control(ok.payload.to_bytes(), run=run, token=token)
+            if not isinstance(msg, wire.Pong) or msg.t_client_ns != t1:
+                continue
+            got += 1
+            rtt = t2 - t1
+            offset = msg.t_server_ns - (t1 + t2) // 2
+            if best is None or rtt < best[0]:
+                best = (rtt, offset)
+    if best is None:
+        raise TimeoutError(f"no clock-sync reply on {keys.sync} within {timeout_s} s")
+    return ClockOffset(offset_ns=best[1], rtt_ns=best[0], samples=got)
+
+
+# ------------------------------------------------------------------------------------------------
+# process plumbing
+
+
+def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
+    """Turn SIGTERM and SIGINT into a stop flag (call from the main thread).
+
+    The first signal sets the returned Event; loops poll it and exit cleanly (closing Zenoh).
+    A second signal raises KeyboardInterrupt when `second_raises`, for a loop that does not poll.
+    """
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        if stop.is_set() and second_raises:
+            raise KeyboardInterrupt(f"signal {signum}")
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def write_ready_file(path: str | os.PathLike[str], info: dict[str, Any]) -> None:
+    """Atomically write `info` as JSON (readers never see a half-written file)."""
+    p = Path(path)
+    tmp = p.with_name(p.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(info))
+    os.replace(tmp, p)
+
+
+def wait_ready_file(
+    path: str | os.PathLike[str],
+    timeout_s: float,
+    *,
+    alive: Any = None,
+    poll_s: float = 0.01,
+) -> dict[str, Any]:
+    """Wait for a ready file written by `write_ready_file`; raise TimeoutError when it does not
+    come, or RuntimeError when `alive` (e.g. a `subprocess.Popen`) has exited meanwhile."""
+    p = Path(path)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if p.exists():
+            with contextlib.suppress(ValueError, OSError):
+                data = json.loads(p.read_text())
+                if isinstance(data, dict):
+                    return data
+        if alive is not None and alive.poll() is not None:
+            raise RuntimeError(f"process exited with {alive.returncode} before {p} appeared")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{p} did not appear within {timeout_s} s")
+        time.sleep(poll_s)

@@ -1,0 +1,361 @@
+"""The middleman as a real process, with the test acting as both sites over one client session.
+
+Lockstep: every sample is delivered with the release tick and horizon the seeded channel
+predicts (the test replays the same `Channel`), and the horizon never lies. Wall: measured added
+delays match a constant delay within a few ms and never exceed the cap. Peer lost: exit code 3.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import tomllib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from netem.models import Channel, direction_seed, ticks
+from teleop import link, wire
+from teleop.netconfig import DIRECTIONS, NetworkConfig
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = "mmtest"
+TOKEN = "tok-123"
+N_DOF = 3
+SRC = {"master_to_slave": "master", "slave_to_master": "slave"}
+
+
+@contextmanager
+def middleman(
+    tmp_path: Path, toml: str, *, clock: str, seed: int, extra: list[str] | None = None
+) -> Iterator[tuple[subprocess.Popen[bytes], list[str]]]:
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(textwrap.dedent(toml))
+    ready = tmp_path / "netem.ready"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cmd = [
+        sys.executable,
+        "-m",
+        "netem",
+        str(scenario),
+        "--listen",
+        "tcp/127.0.0.1:0",
+        "--run-id",
+        RUN,
+        "--token",
+        TOKEN,
+        "--seed",
+        str(seed),
+        "--clock",
+        clock,
+        "--ready-file",
+        str(ready),
+        "--hello-timeout-s",
+        "20",
+        "-v",
+        *(extra or []),
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE)
+    try:
+        info = link.wait_ready_file(ready, 20.0, alive=proc)
+        yield proc, info["endpoints"]
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        assert proc.stderr is not None
+        err = proc.stderr.read().decode(errors="replace")
+        proc.stderr.close()
+        if err:
+            print(err, file=sys.stderr)
+
+
+class FakeSites:
+    """Both sites on one session: tokens, hello, tx publishers, rx mailboxes."""
+
+    def __init__(self, session: Any, keys: link.Keys) -> None:
+        self.keys = keys
+        self.closers: list[Any] = []
+        self.rx = {d: self._own(link.Mailbox(session, keys.rx(d))) for d in DIRECTIONS}
+        self.net = {d: self._own(link.Mailbox(session, keys.net(d))) for d in DIRECTIONS}
+        self.start = self._own(link.Mailbox(session, keys.start))
+        self.tx = {d: self._own(link.Publisher(session, keys.tx(d))) for d in DIRECTIONS}
+        self.hello = {
+            r: self._own(link.Publisher(session, keys.hello(r), priority=link.PRIORITY_CONTROL))
+            for r in wire.ROLES
+        }
+        self.tokens = {r: self._own(link.Token(session, keys.alive(r))) for r in wire.ROLES}
+
+    def _own(self, x: Any) -> Any:
+        self.closers.append(x.close)
+        return x
+
+    def close(self) -> None:
+        for c in reversed(self.closers):
+            c()
+
+    def handshake(self, timeout_s: float = 15.0) -> wire.Start:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for r in wire.ROLES:
+                self.hello[r].put(
+                    wire.encode_hello(run=RUN, token=TOKEN, role=r, pid=os.getpid(), host="test")
+                )
+            buf = self.start.get(0.1)
+            if buf is not None:
+                msg = wire.decode_control(buf, run=RUN, token=TOKEN)
+                assert isinstance(msg, wire.Start), msg
+                for d in DIRECTIONS:
+                    assert self.tx[d].wait_matching(5.0)
+                return msg
+        raise TimeoutError("no start message")
+
+    def send(self, direction: str, seq: int, t: float) -> bytes:
+        q = np.full(N_DOF, 0.001 * seq)
+        buf = wire.encode_sample_values(
+            run=RUN, token=TOKEN, src=SRC[direction], seq=seq, t=t, q=q, qd=-q
+        )
+        self.tx[direction].put(buf)
+        return buf
+
+    def netstats(self, direction: str, timeout_s: float = 5.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            buf = self.net[direction].get(0.1)
+            if buf is None:
+                continue
+            msg = wire.decode_control(buf, run=RUN, token=TOKEN)
+            if isinstance(msg, wire.NetStats):
+                return msg.stats
+        raise TimeoutError(f"no netstats on {direction}")
+
+
+def publish_stop(session: Any, keys: link.Keys) -> None:
+    with link.Publisher(session, keys.stop, priority=link.PRIORITY_CONTROL) as pub:
+        assert pub.wait_matching(5.0)
+        pub.put(wire.encode_stop(run=RUN, token=TOKEN, reason="test done"))
+
+
+LOCKSTEP_TOML = """
+[run]
+control_rate_hz = 1000
+duration_s = 0.3
+clock = "lockstep"
+
+[network]
+delay_max_s = 0.05
+model = "uniform"
+min_s = 0.0035
+max_s = 0.02
+loss = 0.05
+duplicate = 0.05
+
+[network.slave_to_master]
+model = "walk"
+fifo = true
+"""
+
+
+def test_lockstep_release_ticks_and_horizon(tmp_path: Path) -> None:
+    seed = 11
+    n = 300
+    dt = 0.001
+    net = NetworkConfig.model_validate(tomllib.loads(LOCKSTEP_TOML)["network"])
+    replica = {
+        d: Channel(net.channel(d, clock="lockstep", dt_s=dt), direction_seed(seed, d))
+        for d in DIRECTIONS
+    }
+    keys = link.Keys(RUN)
+    with middleman(tmp_path, LOCKSTEP_TOML, clock="lockstep", seed=seed) as (proc, eps):
+        with link.open_session([], eps, mode="client") as session:
+            sites = FakeSites(session, keys)
+            try:
+                start = sites.handshake()
+                assert start.clock == "lockstep"
+                assert start.n_ticks == n
+                for d in DIRECTIONS:
+                    assert start.min_ticks[d] == replica[d].min_ticks
+                assert start.min_ticks["master_to_slave"] == 4  # ceil(3.5 ms / 1 ms)
+                raws: dict[str, dict[int, bytes]] = {d: {} for d in DIRECTIONS}
+                for j in range(n):
+                    for d in DIRECTIONS:
+                        raws[d][j] = sites.send(d, j, j * dt)
+                for d in DIRECTIONS:
+                    check_lockstep_stream(sites, d, raws[d], replica[d], n, dt)
+                publish_stop(session, keys)
+                stats = {d: sites.netstats(d) for d in DIRECTIONS}
+            finally:
+                sites.close()
+        assert proc.wait(10.0) == 0
+    for d in DIRECTIONS:
+        assert stats[d]["received"] == n
+        assert stats[d]["rejected_total"] == 0
+        assert stats[d]["lost"] + stats[d]["delivered"] == n
+        assert stats[d]["delay_s"]["max"] <= stats[d]["cap_s"]
+    assert stats["slave_to_master"]["reordered"] == 0  # fifo
+
+
+def check_lockstep_stream(
+    sites: FakeSites, d: str, raws: dict[int, bytes], ch: Channel, n: int, dt: float
+) -> None:
+    min_ticks = ch.min_ticks
+    delivered_ticks: dict[int, list[int]] = {}
+    horizon_prev = min_ticks - 1
+    undelivered_ok: list[tuple[int, int]] = []  # (release_tick, seq) seen so far
+    seq_expected = 0
+    deadline = time.monotonic() + 15.0
+    while seq_expected < n:
+        assert time.monotonic() < deadline, f"{d}: stuck at seq {seq_expected}"
+        buf = sites.rx[d].get(0.5)
+        if buf is None:
+            continue
+        msg = wire.decode_deliver(buf, run=RUN, token=TOKEN, n=N_DOF, src=SRC[d])
+        assert isinstance(msg, wire.Deliver), msg
+        j = seq_expected
+        want = ch.decide(j, j * dt)
+        got = [(it.release_tick, it.delay_s) for it in msg.items]
+        assert [x for _, x in got] == want, f"{d} seq {j}"
+        for it in msg.items:
+            assert isinstance(it.sample, wire.Sample)
+            assert it.sample.seq == j
+            assert it.raw == raws[j]
+            assert it.release_tick == j + ticks(it.delay_s, dt)
+            assert it.release_tick - j >= min_ticks
+            assert it.delay_s <= ch.spec.cap_s
+            undelivered_ok.append((it.release_tick, j))
+        delivered_ticks[j] = [it.release_tick for it in msg.items if it.release_tick is not None]
+        assert msg.horizon == j + min_ticks
+        assert msg.horizon > horizon_prev
+        horizon_prev = msg.horizon
+        seq_expected += 1
+    # Horizon truth: no sample delivered after a message carrying horizon h has release <= h.
+    horizons = [j + min_ticks for j in range(n)]
+    for j in range(1, n):
+        for rt in delivered_ticks[j]:
+            assert rt > horizons[j - 1], f"{d}: seq {j} release {rt} under horizon"
+
+
+WALL_TOML = """
+[run]
+control_rate_hz = 1000
+duration_s = 0.4
+clock = "wall"
+
+[network]
+delay_max_s = 0.05
+model = "constant"
+delay_s = 0.02
+
+[network.slave_to_master]
+delay_s = 0.01
+"""
+
+
+def test_wall_constant_delay(tmp_path: Path) -> None:
+    n = 400
+    dt = 0.001
+    expected = {"master_to_slave": 0.02, "slave_to_master": 0.01}
+    keys = link.Keys(RUN)
+    arrivals: dict[str, list[tuple[int, int, float]]] = {d: [] for d in DIRECTIONS}
+    stop_rx = threading.Event()
+    with middleman(tmp_path, WALL_TOML, clock="wall", seed=3) as (proc, eps):
+        with link.open_session([], eps, mode="client") as session:
+            sites = FakeSites(session, keys)
+
+            def receiver(d: str) -> None:
+                while not stop_rx.is_set():
+                    buf = sites.rx[d].get(0.1)
+                    if buf is None:
+                        continue
+                    now = time.monotonic_ns()
+                    msg = wire.decode_deliver(buf, run=RUN, token=TOKEN, n=N_DOF, src=SRC[d])
+                    assert isinstance(msg, wire.Deliver)
+                    for it in msg.items:
+                        assert isinstance(it.sample, wire.Sample)
+                        arrivals[d].append((it.sample.seq, now, it.delay_s))
+
+            threads = [threading.Thread(target=receiver, args=(d,)) for d in DIRECTIONS]
+            try:
+                start = sites.handshake()
+                for t in threads:
+                    t.start()
+                t0 = start.t0_ns
+                sent_at: dict[int, float] = {}
+                for j in range(n):
+                    deadline = t0 + round(j * dt * 1e9)
+                    while time.monotonic_ns() < deadline:
+                        time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9 - 2e-4))
+                    t_send = (time.monotonic_ns() - t0) / 1e9
+                    sent_at[j] = t_send
+                    for d in DIRECTIONS:
+                        sites.send(d, j, t_send)
+                end = time.monotonic() + 5.0
+                while time.monotonic() < end and any(len(arrivals[d]) < n for d in DIRECTIONS):
+                    time.sleep(0.01)
+                publish_stop(session, keys)
+                stats = {d: sites.netstats(d) for d in DIRECTIONS}
+            finally:
+                stop_rx.set()
+                for t in threads:
+                    if t.is_alive():
+                        t.join(2.0)
+                sites.close()
+        assert proc.wait(10.0) == 0
+    for d in DIRECTIONS:
+        assert len(arrivals[d]) == n
+        measured = [(now - t0) / 1e9 - sent_at[seq] for seq, now, _ in arrivals[d]]
+        scheduled = {x for _, _, x in arrivals[d]}
+        assert scheduled == {expected[d]}
+        err = [m - expected[d] for m in measured]
+        med = statistics.median(err)
+        print(f"{d}: added-delay error median {med * 1e3:.3f} ms, max {max(err) * 1e3:.3f} ms")
+        print(f"{d}: middleman lateness {stats[d]['lateness_s']}")
+        p90 = sorted(err)[int(0.9 * len(err))]
+        # generous: a loaded 2-core CI host has wake-up tails of many ms (FACTS); the precise
+        # figures are the benchmark's (bench/), not a test's
+        assert -0.0005 < med < 0.010
+        assert p90 < 0.030
+        assert min(err) > -0.0005  # never released early
+        assert stats[d]["lost"] == 0 and stats[d]["released"] == n
+
+
+def test_peer_lost_exit_code(tmp_path: Path) -> None:
+    keys = link.Keys(RUN)
+    with (
+        middleman(tmp_path, LOCKSTEP_TOML, clock="lockstep", seed=1) as (proc, eps),
+        link.open_session([], eps, mode="client") as watcher,
+    ):
+        stop_mb = link.Mailbox(watcher, keys.stop)
+        try:
+            with link.open_session([], eps, mode="client") as session:
+                sites = FakeSites(session, keys)
+                try:
+                    sites.handshake()
+                    for j in range(10):
+                        for d in DIRECTIONS:
+                            sites.send(d, j, j * 0.001)
+                finally:
+                    sites.close()  # the tokens go away long before n_ticks
+            assert proc.wait(10.0) == 3
+            buf = stop_mb.get(5.0)
+            assert buf is not None
+            msg = wire.decode_control(buf, run=RUN, token=TOKEN)
+            assert isinstance(msg, wire.Stop) and msg.reason.startswith("peer_lost:")
+        finally:
+            stop_mb.close()
