@@ -620,7 +620,9 @@ class _Middleman:
                     gone_since.setdefault(role, now)
             judged = {r: t for r, t in gone_since.items() if now - t >= grace_s}
             for lost_role in judged:
-                if not self._site_complete(lost_role):
+                # lockstep cannot go on without a site; in wall time the survivor holds safely
+                # and re-couples if the peer comes back, so the middleman keeps forwarding
+                if self.lockstep and not self._site_complete(lost_role):
                     log.error(
                         "site %s vanished after seq %d of %d",
                         lost_role,

@@ -23,8 +23,16 @@ class Collector:
     telemetry is published before these subscriptions exist."""
 
     def __init__(self, session: Any, run_id: str, token: str, plan: Plan,
-                 name: str = "launcher") -> None:
+                 name: str = "launcher", recorder: Any = None) -> None:
         self.run, self.token, self.plan = run_id, token, plan
+        # the observer records (never a control loop): site batches, the joint view as both
+        # sites' ticks arrive, and the middleman's per-message records
+        self.rec = recorder
+        self.joiner: Any = None
+        if recorder is not None:
+            from teleop.recording import LiveJoiner
+
+            self.joiner = LiveJoiner(plan.dt_s)
         keys = link.Keys(run_id)
         self.role = f"observer-{name}"
         self.pub_hello = link.Publisher(session, keys.hello(self.role),
@@ -52,6 +60,11 @@ class Collector:
                 if batch is not None and len(batch):
                     self.parts[site].append(batch)
                     self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
+                    if self.rec is not None:
+                        self.rec.log_site_batch(batch, self.plan.dt_s)
+                        joint = self.joiner.add(batch)
+                        if joint is not None:
+                            self.rec.log_joint(joint, self.plan)
                 if final is not None:
                     self.finals[site] = final
         for d, box in self.net.items():
@@ -61,6 +74,8 @@ class Collector:
                     self.netstats[m.direction] = m.stats
                 elif isinstance(m, wire.NetRecords):
                     self.netrecs[d].append(m)
+                    if self.rec is not None:
+                        self.rec.log_net_records(d, m, self.plan.dt_s)
 
     def greet(self) -> bool:
         """Say hello until the start is seen; True once the run has started."""
@@ -142,6 +157,8 @@ def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]]
                                             "deadline_miss_fraction", "overruns",
                                             "wall_time_s", "lockstep_wait_s", "ticks")}
     out = summarize(view, plan, network=network, timing=timing)
+    out["safe_hold"] = {s: {"ticks": finals.get(s, {}).get("hold_ticks", 0),
+                            "events": finals.get(s, {}).get("hold_events", [])} for s in sites}
     out["complete"] = bool(fm.get("complete")) and bool(fs.get("complete")) \
         and view.missing_ticks == 0
     return out

@@ -105,6 +105,14 @@ class SiteEngine:
         self.buf = TraceBuffer(site, self.n, trace_capacity)
         self.counts = {"saturated": 0, "speed_over": 0, "joint_limit": 0, "age_over_dbar": 0}
         self.dbar_remote = plan.dbar[other(site)]  # the delay bound of the samples we receive
+        self.hold_damping = sc.run.hold_damping_nms
+
+    def decoupled_remote(self, last: Held) -> Held:
+        """The remote input of a safe hold: this site's own proxy (or robot) position, at rest,
+        so the proxy-proxy coupling exerts no force. It keeps the send time of the last real
+        sample, so the age at use still tells how stale the link is."""
+        own = self.ctrl.outgoing(self.state, Observation(*self.robot.state()))
+        return Held(last.seq, last.t_send_s, Remote(own.q.copy(), np.zeros(self.n)))
 
     def initial_remote(self) -> Held:
         """Until a sample arrives: the other proxy's start position, stamped t = 0."""
@@ -112,14 +120,22 @@ class SiteEngine:
         return Held(-1, 0.0, Remote(q0j.copy(), np.zeros(self.n)))
 
     def tick(self, k: int, held: Held, *, period_s: float = 0.0, overrun: bool = False,
-             hold: bool = False, t_now_s: float | None = None) -> Remote:
+             hold: bool = False, t_now_s: float | None = None,
+             coupling: float = 1.0) -> Remote:
         """One tick. ``t_now_s``: when the sample is used (wall clock, since the run's start);
-        default the scheduled tick time ``k dt`` (lockstep)."""
+        default the scheduled tick time ``k dt`` (lockstep).
+
+        Safe hold (``coupling`` < 1, wall clock, peer lost): the controller's torque is blended
+        with pure damping ``-hold_damping q'`` as ``c tau + (1 - c) tau_hold``; the site ramps
+        ``c`` back to 1 on recovery so that re-coupling makes no torque jump. ``held`` is then
+        the site's own proxy (decoupled from the remote one), see ``decoupled_remote``."""
         t = k * self.dt
         q, qd = self.robot.state()
         obs = Observation(q, qd)
         out = self.ctrl.outgoing(self.state, obs)
         tau, self.state = self.ctrl.step(self.state, obs, held.remote)
+        if coupling < 1.0:
+            tau = coupling * tau - (1.0 - coupling) * self.hold_damping * qd
         applied, measured = self.agent.torque(t, q, qd)
         g = self.robot.gravity(q)
         cmd = tau + (1.0 + self.grav_err) * g

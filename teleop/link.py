@@ -61,6 +61,9 @@ PRIORITY_SAMPLES: Final[PriorityName] = "real_time"
 PRIORITY_CONTROL: Final[PriorityName] = "interactive_high"
 PRIORITY_TELEMETRY: Final[PriorityName] = "data_low"
 
+#: how long a connecting session keeps trying to reach its endpoints at open
+CONNECT_TIMEOUT_MS: Final = 30_000
+
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 
 
@@ -94,6 +97,14 @@ def session_config(
         conf.insert_json5("adminspace/enabled", "true")
         if lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+        if connect:
+            # processes started by hand come up in any order: keep trying to reach the hub
+            # (a client's default is to fail at once) and retry fast
+            conf.insert_json5("connect/timeout_ms", str(int(CONNECT_TIMEOUT_MS)))
+            conf.insert_json5("connect/exit_on_failure", "true")
+            conf.insert_json5(
+                "connect/retry",
+                "{period_init_ms: 100, period_max_ms: 500, period_increase_factor: 2}")
     except zenoh.ZError as exc:
         raise ConfigError(
             f"bad zenoh endpoint in listen={listen} connect={connect}: {exc}"

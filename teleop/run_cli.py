@@ -94,6 +94,39 @@ def load_plan(a: argparse.Namespace) -> Any:
     return plan
 
 
+def add_recording_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recording (Rerun)")
+    g.add_argument("--save", metavar="PATH.rrd", help="write the run's recording to this file")
+    g.add_argument("--viewer", metavar="URL", help="stream to a running viewer "
+                   "(rerun+http://HOST:PORT/proxy)")
+    g.add_argument("--spawn", action="store_true", help="start a viewer (needs a display)")
+    g.add_argument("--serve", nargs="?", const="127.0.0.1", default=None, metavar="ADDR",
+                   help="serve the web viewer (default on 127.0.0.1) and print the URL to open")
+    g.add_argument("--recording-id", default=None, help="Rerun recording id (default: run id)")
+
+
+def make_recorder(a: argparse.Namespace, plan: Any, run_id: str, role: str) -> Any:
+    """A Recorder for the sinks asked for, or None (no recording: nothing is imported)."""
+    if not (a.save or a.viewer or a.spawn or a.serve):
+        return None
+    from teleop.recording import Recorder
+
+    rec = Recorder(run_id=run_id, recording_id=a.recording_id or run_id, role=role,
+                   save=a.save, viewer=a.viewer, spawn=a.spawn,
+                   serve=a.serve if a.serve else False)
+    rec.log_metadata(plan, overrides=overrides_of(a))
+    rec.log_world(plan)
+    return rec
+
+
+def finish_recording(rec: Any, summary: dict[str, Any] | None, *, serve: bool) -> None:
+    if rec is None:
+        return
+    if summary is not None:
+        rec.log_summary(summary)
+    rec.close(keep_serving=serve)
+
+
 def check_certified(plan: Any, *, allow: bool) -> None:
     cert = plan.cert
     problems = []
@@ -215,12 +248,15 @@ def cmd_run(a: argparse.Namespace) -> int:
     interrupted = threading.Event()
     old = signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
     t_start = time.monotonic()
+    rec = None
+    summary: dict[str, Any] | None = None
     try:
+        rec = make_recorder(a, plan, run_id, "launcher")
         children.append(Child("netem", ["netem", *scen, "--listen", listen, "--observers", "1",
                                         *common], work))
         _wait_ready(children[0], wait_ready_file)
         with open_session([], [listen], mode="client") as ses:
-            col = Collector(ses, run_id, token, plan)
+            col = Collector(ses, run_id, token, plan, recorder=rec)
             try:
                 for role in ("master", "slave"):
                     children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
@@ -241,6 +277,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         stop_children(children)
         if not failed_keep_logs(children, work):
             shutil.rmtree(work, ignore_errors=True)
+        finish_recording(rec, summary, serve=bool(a.serve))
     if a.summary_json:
         Path(a.summary_json).write_text(json.dumps(summary, indent=2))
     if not a.quiet:
@@ -299,6 +336,55 @@ def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threadin
         prog.close()
 
 
+def cmd_watch(a: argparse.Namespace) -> int:
+    """Observe a run started by hand: collect both sites' telemetry, print the summary."""
+    from teleop.collect import Collector
+    from teleop.link import install_signal_handlers, open_session
+
+    plan = load_plan(a)
+    stop = install_signal_handlers()
+    connect = a.connect or ["tcp/127.0.0.1:7447"]
+    t0 = time.monotonic()
+    rec = make_recorder(a, plan, a.run_id, f"observer-{a.name}")
+    summary: dict[str, Any] | None = None
+    with open_session([], connect, mode="client") as ses:
+        col = Collector(ses, a.run_id, token_of(a), plan, name=a.name, recorder=rec)
+        try:
+            prog = None
+            while not stop.is_set():
+                started = col.greet()
+                col.poll()
+                if len(col.finals) == 2 and len(col.netstats) == 2:
+                    break
+                if not started and time.monotonic() - t0 > a.start_timeout_s:
+                    raise PeerLost(f"no start within {a.start_timeout_s:.0f} s: is the middleman "
+                                   f"running with --observers 1 at {connect}?")
+                if started and prog is None:
+                    from teleop.report import Progress
+
+                    prog = Progress(plan.scenario.s.run.n_ticks,
+                                    enabled=not a.quiet and sys.stderr.isatty())
+                if prog is not None:
+                    prog.update(col.progress())
+                time.sleep(0.05)
+            if prog is not None:
+                prog.close()
+            if stop.is_set():
+                return EXIT_INT
+            col.wait_final(timeout_s=5.0)
+            summary = col.summary(wall_time_s=time.monotonic() - t0)
+        finally:
+            col.close()
+            finish_recording(rec, summary, serve=bool(a.serve))
+    if a.summary_json:
+        Path(a.summary_json).write_text(json.dumps(summary, indent=2))
+    if not a.quiet:
+        from teleop.report import print_summary
+
+        print_summary(summary)
+    return EXIT_OK if summary.get("complete") else EXIT_PEER
+
+
 def cmd_forward(module: str) -> Callable[[argparse.Namespace], int]:
     def run(a: argparse.Namespace) -> int:
         os.execv(sys.executable, [sys.executable, "-m", module, *a.rest])
@@ -313,7 +399,17 @@ def register(sub: Any) -> None:
                    help="where the middleman listens (default a free loopback port)")
     r.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
     r.add_argument("--quiet", action="store_true")
+    add_recording_args(r)
     r.set_defaults(fn=cmd_run)
+    w = sub.add_parser("watch", help="observe a run started by hand and print its summary "
+                                     "(start the middleman with --observers 1)")
+    add_scenario_args(w)
+    add_network_args(w)
+    w.add_argument("--name", default="watch", help="observer name (unique per run)")
+    w.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
+    w.add_argument("--start-timeout-s", type=float, default=120.0)
+    add_recording_args(w)
+    w.set_defaults(fn=cmd_watch)
     for name, module in (("netem", "netem"), ("master", "master_site"), ("slave", "slave_site")):
         f = sub.add_parser(name, help=f"run the {name} process by hand (python -m {module})",
                            add_help=False)

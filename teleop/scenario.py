@@ -46,6 +46,12 @@ class RunConfig(_Model):
     physics_substeps: Annotated[int, Field(ge=1, le=100)] = 1
     clock: Literal["lockstep", "wall"] = "lockstep"
     seed: Annotated[int, Field(ge=0)] = 0
+    #: wall clock: a remote sample older than this puts the site in safe hold
+    peer_timeout_s: PosFloat = 0.25
+    #: safe hold: damping that brings the robot to rest (N m s/rad)
+    hold_damping_nms: PosFloat = 2.0
+    #: after a safe hold, the controller's torque is ramped back in over this time
+    recouple_s: PosFloat = 0.5
 
     @property
     def dt_s(self) -> float:

@@ -106,10 +106,11 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             closers.append(token)
             if opts.ready_file:
                 link.write_ready_file(opts.ready_file, {"role": role, "pid": os.getpid()})
+            # clock sync before the hello: the start (t0) comes only ~0.2 s ahead
+            offset = _clock_offset(opts, ses, keys)
             start = _wait_start(opts, hello, ctl, stopbox, stop)
             if start is None:
                 return 130
-            offset = _clock_offset(opts, ses, keys)
             return _loop(plan, opts, rb, agent, start, offset, rx, stopbox, watch, tx, tele, stop)
         finally:
             for c in reversed(closers):
@@ -169,6 +170,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     wall0 = time.monotonic()
     periods: list[float] = []
     wait_s = 0.0  # lockstep: blocked on the inbound horizon
+    guard = SafeHold(plan, opts, eng, watch, peer_keys)
 
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
         nonlocal horizon
@@ -223,7 +225,12 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 take_deliveries(rx.drain(), t_now)
                 periods.append(period)
             held = inbox.take(k)
-            out = eng.tick(k, held, period_s=period, t_now_s=t_now)
+            coupling = 1.0
+            if not lockstep:
+                assert t_now is not None
+                coupling, held = guard.check(k, t_now, held)
+            out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling,
+                           hold=coupling < 1.0)
             tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
                                              q=out.q, qd=out.qd))
             if pacer is not None:
@@ -251,6 +258,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "overruns": pacer.overruns if pacer else 0,
             "used_samples": inbox.used,
             "lockstep_wait_s": wait_s,
+            "hold_events": guard.events,
+            "hold_ticks": guard.ticks,
         }
         tele.put(encode_tele(run=run, token=tok, site=role, final=final))
     if status == 0:
@@ -258,11 +267,50 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     return status
 
 
-def run_site_main(role: Site, argv: list[str] | None, make_agent: AgentFactory) -> int:
-    """The shared ``__main__`` of master_site and slave_site."""
-    from teleop.cli import site_main
+class SafeHold:
+    """Wall clock: decouple and damp the robot when the link goes quiet, re-couple smoothly.
 
-    return site_main(role, argv, make_agent)
+    The peer counts as lost when the remote sample in use is older than ``run.peer_timeout_s``
+    or when the middleman's or the other site's liveliness token is gone. Then the site's proxy
+    is decoupled from the remote one (its remote input is its own position) and the robot is
+    damped to rest. When samples flow again the controller's torque is ramped back in over
+    ``run.recouple_s``: the proxy state is continuous, so re-coupling makes no torque jump.
+    """
+
+    def __init__(self, plan: Plan, opts: SiteOptions, eng: SiteEngine, watch: link.PeerWatch,
+                 peer_keys: list[str]) -> None:
+        run = plan.scenario.s.run
+        self.timeout = run.peer_timeout_s
+        self.ramp_ticks = max(1, round(run.recouple_s / plan.dt_s))
+        self.opts, self.eng, self.watch, self.peer_keys = opts, eng, watch, peer_keys
+        self.holding = False
+        self.since = 0
+        self.recovered_at: int | None = None
+        self.events: list[dict[str, Any]] = []
+        self.ticks = 0
+
+    def check(self, k: int, t_now: float, held: Any) -> tuple[float, Any]:
+        age = t_now - held.t_send_s
+        lost = [key.rsplit("/", 1)[-1] for key in self.peer_keys if key in self.watch.lost]
+        ok = age <= self.timeout and not lost
+        if not ok and not self.holding:
+            why = f"lost {', '.join(lost)}" if lost else f"remote sample {age:.3f} s old"
+            log(self.opts, f"safe hold at tick {k}: {why}")
+            self.events.append({"tick": k, "event": "hold", "reason": why})
+            self.holding, self.since, self.recovered_at = True, k, None
+        elif ok and self.holding:
+            log(self.opts, f"re-coupled at tick {k} after {(k - self.since) * self.eng.dt:.3f} s")
+            self.events.append({"tick": k, "event": "recouple"})
+            self.holding, self.recovered_at = False, k
+        if self.holding:
+            self.ticks += 1
+            return 0.0, self.eng.decoupled_remote(held)
+        if self.recovered_at is not None:
+            c = (k - self.recovered_at) / self.ramp_ticks
+            if c < 1.0:
+                return c, held
+            self.recovered_at = None
+        return 1.0, held
 
 
-__all__ = ["SiteOptions", "run_site", "run_site_main", "TeleopError"]
+__all__ = ["SiteOptions", "run_site", "TeleopError"]

@@ -1,0 +1,130 @@
+"""The dashboards: Rerun blueprints as code, over the entity paths of ``teleop.entities``.
+
+``tracking`` (the default): both robots in 3D, joint and proxy positions, the error norm inside
+the S_I / S_A bands with the envelope (the paper's radii as printed are there but hidden: toggle
+them in the blueprint panel). ``stability``: V(t) under its bound, age at use against dbar, the
+external torques against their bounds, control torques and saturation. ``network``: the added
+delay per message, its histogram, loss/duplicate/reorder/reject counts. ``timing``: tick period
+against dt, overruns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import rerun.blueprint as rrb
+
+from teleop import entities as ent
+
+#: every dashboard opens on the simulated-time timeline
+_TIME = ent.SIM_TIME
+
+
+def _panels(view: rrb.ContainerLike) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        view,
+        rrb.TimePanel(timeline=_TIME, state="expanded"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
+    )
+
+
+def _series(name: str, contents: list[str], **kw: object) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(name=name, origin="/", contents=contents,
+                              plot_legend=rrb.PlotLegend(visible=True), **kw)  # type: ignore[arg-type]
+
+
+def _run_info() -> rrb.Container:
+    """The recording's provenance: scenario text, certificate, run info."""
+    return rrb.Tabs(
+        rrb.TextDocumentView(origin=ent.META_SCENARIO, name="scenario"),
+        rrb.TextDocumentView(origin=ent.META_CERTIFICATE, name="certificate"),
+        rrb.TextDocumentView(origin=ent.META_RUN, name="run"),
+        name="run info",
+    )
+
+
+def _events() -> rrb.TextLogView:
+    return rrb.TextLogView(origin=ent.EVENTS_ROOT, name="violations")
+
+
+def world_view() -> rrb.Spatial3DView:
+    return rrb.Spatial3DView(name="robots", origin=ent.WORLD, contents=[f"+ {ent.WORLD}/**"])
+
+
+def tracking() -> rrb.Blueprint:
+    positions = _series("positions q and proxies qh", [
+        ent.site_vector("master", "q"), ent.site_vector("slave", "q"),
+        ent.site_vector("master", "qh"), ent.site_vector("slave", "qh")])
+    error = _series(
+        "||q_m - q_s|| in S_I / S_A (corrected; paper as printed: hidden)",
+        [ent.ERROR_NORM, ent.ERROR_ENVELOPE, ent.BAND_S_I, ent.BAND_S_A,
+         ent.BAND_S_I_PAPER, ent.BAND_S_A_PAPER],
+        overrides={ent.BAND_S_I_PAPER: rrb.EntityBehavior(visible=False),
+                   ent.BAND_S_A_PAPER: rrb.EntityBehavior(visible=False)})
+    proxy = _series("robot-proxy and proxy-proxy errors",
+                    [f"{ent.ERROR_ROOT}/robot_proxy/**", ent.ERROR_PROXY_PROXY])
+    return _panels(rrb.Tabs(
+        rrb.Horizontal(
+            rrb.Vertical(world_view(), _events(), row_shares=[3, 1]),
+            rrb.Vertical(positions, error, proxy),
+            column_shares=[2, 3],
+            name="tracking",
+        ),
+        _run_info(),
+    ))
+
+
+def stability() -> rrb.Blueprint:
+    lyap = _series("V(t) and its bound (eq. 61)", [ent.STABILITY_V, ent.STABILITY_V_BOUND])
+    age = _series("age at use vs dbar", [f"{ent.DELAY_ROOT}/**"])
+    ext = _series("||tau_h||, ||tau_e|| vs bounds", [f"{ent.TORQUE_ROOT}/**"])
+    ctrl = _series("control torques (sent to the motors)", [
+        ent.site_vector("master", "tau_cmd"), ent.site_vector("slave", "tau_cmd")])
+    flags = _series("saturation and other flags", [ent.site_flags(s) for s in ent.SITES])
+    return _panels(rrb.Tabs(
+        rrb.Horizontal(
+            rrb.Vertical(lyap, age, ext),
+            rrb.Vertical(ctrl, flags, _events()),
+            name="stability",
+        ),
+        _run_info(),
+    ))
+
+
+def network() -> rrb.Blueprint:
+    cols = []
+    for d in ent.DIRECTIONS:
+        cols.append(rrb.Vertical(
+            _series(f"added delay {d} [s]", [ent.net_added_delay(d), ent.net_lateness(d)]),
+            rrb.BarChartView(origin=ent.net_histogram(d), name=f"delay histogram {d} [ms]"),
+            _series(f"counts {d}", [ent.net_counts(d)]),
+            name=d,
+        ))
+    age = _series("age at use vs dbar (what the proof sees)", [f"{ent.DELAY_ROOT}/**"])
+    return _panels(rrb.Tabs(
+        rrb.Vertical(rrb.Horizontal(*cols), age, row_shares=[3, 1], name="network"),
+        _run_info(),
+    ))
+
+
+def timing() -> rrb.Blueprint:
+    per = [_series(f"{s} tick period vs dt [s]",
+                   [ent.timing_period(s), ent.timing_nominal(s)]) for s in ent.SITES]
+    flags = _series("overruns (and other flags)", [ent.site_flags(s) for s in ent.SITES])
+    return _panels(rrb.Tabs(
+        rrb.Vertical(*per, flags, name="timing"),
+        _run_info(),
+    ))
+
+
+DASHBOARDS: dict[str, Callable[[], rrb.Blueprint]] = {
+    "tracking": tracking,
+    "stability": stability,
+    "network": network,
+    "timing": timing,
+}
+DEFAULT = ent.DEFAULT_DASHBOARD
+# teleop replay knows the names from teleop.entities (it does not import this package)
+assert tuple(DASHBOARDS) == ent.DASHBOARD_NAMES, "keep teleop.entities.DASHBOARD_NAMES in step"
