@@ -122,6 +122,12 @@ def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = N
             "speed_over_bound_ticks": int(np.sum(m["speed_over"]) + np.sum(s["speed_over"])),
             "joint_limit_ticks": int(np.sum(m["joint_limit"]) + np.sum(s["joint_limit"])),
         },
+        "torque": {
+            "tau_h_max_norm": float(np.max(m["tau_ext_norm"])) if len(t) else None,
+            "tau_e_max_norm": float(np.max(s["tau_ext_norm"])) if len(t) else None,
+            "tau_h_bound": sc.operator.tau_max_nm,
+            "tau_e_bound": sc.environment.tau_max_nm,
+        },
         "delay": {
             # age at use of what the slave receives is the master-to-slave delay
             "master_to_slave": _stats(s["age_s"]),
