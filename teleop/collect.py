@@ -159,6 +159,10 @@ def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]]
     out = summarize(view, plan, network=network, timing=timing)
     out["safe_hold"] = {s: {"ticks": finals.get(s, {}).get("hold_ticks", 0),
                             "events": finals.get(s, {}).get("hold_events", [])} for s in sites}
-    out["complete"] = bool(fm.get("complete")) and bool(fs.get("complete")) \
-        and view.missing_ticks == 0
+    # the sites ran every tick; the telemetry can still have gaps (a peer frozen past the
+    # lease is disconnected, and what it published meanwhile is gone): say so, by how much
+    out["sites_complete"] = bool(fm.get("complete")) and bool(fs.get("complete"))
+    n_expected = plan.scenario.s.run.n_ticks
+    out["telemetry_missing_ticks"] = max(0, n_expected - len(view.t)) + view.missing_ticks
+    out["complete"] = out["sites_complete"] and out["telemetry_missing_ticks"] == 0
     return out

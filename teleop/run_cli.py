@@ -201,6 +201,13 @@ class Child:
         keep = [t for t in text if "pybullet build time" not in t]
         return "\n".join(keep[-lines:])
 
+    def error_line(self) -> str:
+        """The child's last error line, if it printed one."""
+        for line in reversed(self.tail(20).splitlines()):
+            if "error" in line.lower():
+                return line.strip()
+        return ""
+
     def terminate(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -233,7 +240,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from teleop.link import free_port, open_session, wait_ready_file
 
     plan = load_plan(a)
-    run_id = f"r{int(time.time())}-{secrets.token_hex(3)}"
+    run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
     token = secrets.token_hex(16)
     listen = a.listen[0] if a.listen else f"tcp/127.0.0.1:{free_port()}"
     work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
@@ -284,8 +291,11 @@ def cmd_run(a: argparse.Namespace) -> int:
         from teleop.report import print_summary
 
         print_summary(summary)
-    if not summary.get("complete", True):
+    if not summary.get("sites_complete", True):
         return EXIT_PEER
+    if not summary.get("complete", True):
+        print(f"teleop: the summary is partial: {summary['telemetry_missing_ticks']} ticks of "
+              "telemetry are missing", file=sys.stderr)
     return EXIT_OK
 
 
@@ -301,6 +311,8 @@ def _wait_ready(c: Child, wait_ready_file: Any) -> None:
     try:
         wait_ready_file(c.ready, CHILD_READY_TIMEOUT_S, alive=c.proc)
     except (RuntimeError, TimeoutError) as e:
+        if c.proc.poll() == EXIT_CONFIG:  # its own one-line error (a bad endpoint, scenario...)
+            raise ConfigError(c.error_line() or f"{c.name}: bad configuration") from None
         raise PeerLost(f"{c.name} did not start: {e}\n{c.tail()}") from None
 
 
@@ -320,10 +332,12 @@ def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threadin
             for c in done:
                 rc = c.poll()
                 if rc != 0:
+                    how = f"was killed by signal {-rc}" if rc is not None and rc < 0 \
+                        else f"exited with {rc}"
                     tail = c.tail()
-                    print(f"teleop: {c.name} exited with {rc}; stopping the others"
+                    print(f"teleop: {c.name} {how}; stopping the others"
                           + (f"\n{tail}" if tail else ""), file=sys.stderr)
-                    return EXIT_PEER
+                    return EXIT_CONFIG if rc == EXIT_CONFIG else EXIT_PEER
             sites = [c for c in children if c.name in ("master", "slave")]
             if all(c.poll() == 0 for c in sites):
                 return EXIT_OK
@@ -382,7 +396,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
         from teleop.report import print_summary
 
         print_summary(summary)
-    return EXIT_OK if summary.get("complete") else EXIT_PEER
+    return EXIT_OK if summary.get("sites_complete") else EXIT_PEER
 
 
 def cmd_forward(module: str) -> Callable[[argparse.Namespace], int]:
@@ -398,6 +412,8 @@ def register(sub: Any) -> None:
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="where the middleman listens (default a free loopback port)")
     r.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
+    r.add_argument("--run-id", default=None, help="run id (default: a fresh one); the token "
+                   "is always fresh and never leaves this host's processes")
     r.add_argument("--quiet", action="store_true")
     add_recording_args(r)
     r.set_defaults(fn=cmd_run)

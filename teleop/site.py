@@ -91,8 +91,9 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             closers.append(rx)
             ctl = link.Mailbox(ses, keys.start)
             closers.append(ctl)
-            stopbox = link.Mailbox(ses, keys.stop)
-            closers.append(stopbox)
+            stopbox_raw = link.Mailbox(ses, keys.stop)
+            closers.append(stopbox_raw)
+            stopbox = StopSignal(stopbox_raw, opts.run_id, opts.token)
             watch = link.PeerWatch(ses, keys.alive_any)
             closers.append(watch)
             tx = link.Publisher(ses, keys.tx(_direction_out(role)))
@@ -118,7 +119,7 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
 
 
 def _wait_start(opts: SiteOptions, hello: link.Publisher, ctl: link.Mailbox,
-                stopbox: link.Mailbox, stop: threading.Event) -> wire.Start | None:
+                stopbox: StopSignal, stop: threading.Event) -> wire.Start | None:
     """Say hello until the middleman announces the start."""
     msg = wire.encode_hello(run=opts.run_id, token=opts.token, role=opts.role, pid=os.getpid(),
                             host=socket.gethostname())
@@ -132,8 +133,8 @@ def _wait_start(opts: SiteOptions, hello: link.Publisher, ctl: link.Mailbox,
                 m = wire.decode_control(raw, run=opts.run_id, token=opts.token)
                 if isinstance(m, wire.Start):
                     return m
-        if len(stopbox):
-            raise PeerLost("the run was stopped before it started")
+        if stopbox.reason():
+            raise PeerLost(f"the run was stopped before it started ({stopbox.reason()})")
     raise PeerLost(f"no start from the middleman within {START_TIMEOUT_S:.0f} s "
                    f"(is `teleop netem` running and reachable at {opts.connect or opts.listen}?)")
 
@@ -151,7 +152,7 @@ def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> int:
 
 
 def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.Start,
-          offset_ns: int, rx: link.Mailbox, stopbox: link.Mailbox, watch: link.PeerWatch,
+          offset_ns: int, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
           tx: link.Publisher, tele: link.Publisher, stop: threading.Event) -> int:
     role = opts.role
     dt = plan.dt_s
@@ -193,8 +194,9 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     status = 0
     try:
         for k in range(N):
-            if stop.is_set() or len(stopbox):
-                log(opts, f"stopped at tick {k}")
+            if stop.is_set() or stopbox.reason():
+                log(opts, f"stopped at tick {k}" + (f": {stopbox.reason()}"
+                                                     if stopbox.reason() else ""))
                 status = 130 if stop.is_set() else 3
                 break
             period = 0.0
@@ -204,10 +206,12 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 t_wait0 = time.perf_counter()
                 while horizon < k:
                     if rx.wait(0.2):
+                        h0 = horizon
                         take_deliveries(rx.drain(), None)
-                        last = time.monotonic()
+                        if horizon > h0:  # progress (garbage on the key is no progress)
+                            last = time.monotonic()
                         continue
-                    if stop.is_set() or len(stopbox):
+                    if stop.is_set() or stopbox.reason():
                         break
                     lost = [key.rsplit("/", 1)[-1] for key in peer_keys if key in watch.lost]
                     if lost:
@@ -216,8 +220,10 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                         raise PeerLost(f"{role}: no data from the middleman for "
                                        f"{STALL_TIMEOUT_S:.0f} s at tick {k}")
                 wait_s += time.perf_counter() - t_wait0
-                if horizon < k:
-                    continue
+                if horizon < k:  # stopped while waiting
+                    status = 130 if stop.is_set() else 3
+                    log(opts, f"stopped at tick {k}: {stopbox.reason() or 'signal'}")
+                    break
             else:
                 assert pacer is not None
                 start_ns, period = pacer.wait(k)
@@ -265,6 +271,22 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     if status == 0:
         log(opts, f"done: {k} ticks in {time.monotonic() - wall0:.2f} s")
     return status
+
+
+class StopSignal:
+    """The run's stop message (ctl/stop): only a valid one of this run counts."""
+
+    def __init__(self, box: link.Mailbox, run: str, token: str) -> None:
+        self.box, self.run, self.token = box, run, token
+        self._reason: str | None = None
+
+    def reason(self) -> str | None:
+        if self._reason is None and len(self.box):
+            for raw in self.box.drain():
+                m = wire.decode_control(raw, run=self.run, token=self.token)
+                if isinstance(m, wire.Stop):
+                    self._reason = m.reason or "stop"
+        return self._reason
 
 
 class SafeHold:

@@ -1,0 +1,308 @@
+"""Reliability with real processes: garbage on every key, killed and frozen peers, SIGTERM,
+bad configuration. Bounds are generous (a loaded 2-core CI machine); the detection and shutdown
+times themselves are figures of bench/reliability.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from helpers import ROOT, SCENARIOS, run_summary, teleop
+
+from teleop import link, wire
+
+DEMO = SCENARIOS / "demo.toml"
+
+
+def spawn_run(tmp: Path, *args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "teleop.cli", "run", *args],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, stdin=subprocess.DEVNULL)
+
+
+def run_pids(run_id: str) -> list[int]:
+    """The processes of a run (they all carry --run-id RUN on their command line)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"--run-id" in cmd and run_id.encode() in cmd and int(d) != os.getpid():
+            out.append(int(d))
+    return out
+
+
+def wait_for(pred, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def site_pid(run_id: str, module: str) -> int:
+    def find():
+        for pid in run_pids(run_id):
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            if f"-m\0{module}\0".encode() in cmd:
+                return pid
+        return None
+
+    return wait_for(find, 60, f"{module} of {run_id}")
+
+
+def wait_running(run_id: str, timeout: float = 60.0) -> None:
+    """Until the run's sites are past start-up (their logs say so through the ready files)."""
+    site_pid(run_id, "master_site")
+    site_pid(run_id, "slave_site")
+    time.sleep(0.0)
+
+
+def garbage_payloads(rng: random.Random, run_id: str) -> list[bytes]:
+    """Random bytes, wrong schemas, NaN, wrong lengths, and well-formed messages of this run
+    with a guessed token (an outsider knows the run id from the key, never the token)."""
+    n = 2
+    good = wire.encode_sample_values(run=run_id, token="guess", src="master", seq=1, t=0.0,
+                                     q=[0.0] * n, qd=[0.0] * n)
+    base = msgpack.unpackb(good)
+    out = [rng.randbytes(rng.randint(0, 64)), b"", b"\xc1", msgpack.packb([1, 2, 3]),
+           msgpack.packb({"v": 99}), good]
+    for mut in ({"v": 2}, {"q": [float("nan")] * n}, {"q": [0.0] * (n + 1)}, {"seq": -1},
+                {"tok": "wrong"}, {"run": "other"}, {"t": 1e9}, {"q": "x"}):
+        d = dict(base)
+        d.update(mut)
+        out.append(msgpack.packb(d))
+    out.append(wire.encode_stop(run=run_id, token="guess", reason="forged"))
+    out.append(wire.encode_deliver(run=run_id, token="guess", samples=[(good, 5, 0.0)],
+                                   horizon=10**6))
+    return out
+
+
+@pytest.mark.slow
+def test_garbage_on_every_key_changes_nothing(tmp_path):
+    """Lockstep: a run flooded with garbage on all its keys has the undisturbed digest."""
+    clean = run_summary(tmp_path, DEMO, "--duration", "2", name="clean")
+    port = link.free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    run_id = "garbage-test"
+    out = tmp_path / "dirty.json"
+    proc = spawn_run(tmp_path, str(DEMO), "--duration", "2", "--quiet", "--listen", ep,
+                     "--run-id", run_id, "--summary-json", str(out))
+    stop = threading.Event()
+    sent = [0]
+
+    def flood():
+        keys = link.Keys(run_id)
+        names = [keys.m2s_tx, keys.m2s_rx, keys.s2m_tx, keys.s2m_rx, keys.tele_master,
+                 keys.tele_slave, keys.net_m2s, keys.net_s2m, keys.hello("master"),
+                 keys.hello("observer-x"), keys.start, keys.stop]
+        rng = random.Random(0)
+        with link.open_session([], [ep], mode="client") as ses:
+            pubs = [link.Publisher(ses, k) for k in names]
+            try:
+                payloads = garbage_payloads(rng, run_id)
+                deadline = time.monotonic() + 60
+                while not stop.is_set() and time.monotonic() < deadline:
+                    for pub in pubs:
+                        pub.put(rng.choice(payloads))
+                        sent[0] += 1
+                    # a forged sync query too
+                    for _ in ses.get(keys.sync, payload=b"\x00garbage", timeout=0.05):
+                        pass
+                    time.sleep(0.002)
+            finally:
+                for pub in pubs:
+                    pub.close()
+
+    th = threading.Thread(target=flood, daemon=True)
+    th.start()
+    try:
+        rc = proc.wait(180)
+    finally:
+        stop.set()
+        th.join(10)
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 0, proc.stderr.read()[-2000:]
+    dirty = json.loads(out.read_text())
+    assert sent[0] > 500
+    assert dirty["trajectory_digest"] == clean["trajectory_digest"]
+    rej = {d: dirty["network"][d]["rejected_by_reason"] for d in dirty["network"]}
+    total = sum(sum(r.values()) for r in rej.values())
+    assert total > 100, rej
+    reasons = set().union(*[set(r) for r in rej.values()])
+    assert {"not_msgpack", "bad_token"} <= reasons, reasons
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["slave_site", "netem"])
+def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
+    run_id = f"kill-{victim}"
+    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id)
+    try:
+        pid = site_pid(run_id, victim)
+        wait_for(lambda: site_pid(run_id, "master_site"), 60, "master")
+        time.sleep(3.0)  # well into the run
+        t0 = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        rc = proc.wait(30)
+        took = time.monotonic() - t0
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 3
+    assert victim.split("_")[0] in err and "killed by signal 9" in err
+    assert took < 10.0
+    wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
+
+
+@pytest.mark.slow
+def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
+    run_id = "freeze-lockstep"
+    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id)
+    pid = None
+    try:
+        pid = site_pid(run_id, "slave_site")
+        time.sleep(3.0)
+        t0 = time.monotonic()
+        os.kill(pid, signal.SIGSTOP)
+        rc = proc.wait(30)
+        took = time.monotonic() - t0
+        err = proc.stderr.read()
+    finally:
+        if pid is not None:
+            with __import__("contextlib").suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 3, err[-2000:]
+    assert "slave" in err
+    assert took < 10.0
+    wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
+
+
+@pytest.mark.slow
+def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path):
+    run_id = "sigterm-test"
+    rrd = tmp_path / "run.rrd"
+    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id,
+                     "--save", str(rrd))
+    try:
+        site_pid(run_id, "slave_site")
+        time.sleep(4.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 130
+    assert took < 8.0
+    wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
+    from teleop.recording import read_recording
+
+    data = read_recording(rrd)
+    assert data.scenario_text and "planar2" in data.scenario_text
+    assert len(data.sites["master"]) > 500  # what ran before the signal is in the file
+
+
+@pytest.mark.slow
+def test_wall_clock_frozen_peer_holds_then_recouples(tmp_path):
+    run_id = "hold-test"
+    out = tmp_path / "hold.json"
+    proc = spawn_run(tmp_path, str(DEMO), "--clock", "wall", "--duration", "10", "--quiet",
+                     "--run-id", run_id, "--summary-json", str(out))
+    try:
+        pid = site_pid(run_id, "slave_site")
+        time.sleep(5.0)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(pid, signal.SIGCONT)
+        rc = proc.wait(120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 0, proc.stderr.read()[-2000:]
+    s = json.loads(out.read_text())
+    ev = [e["event"] for e in s["safe_hold"]["master"]["events"]]
+    assert "hold" in ev and "recouple" in ev
+    assert ev.index("hold") < len(ev) - 1 - ev[::-1].index("recouple")
+    assert s["safe_hold"]["master"]["ticks"] > 200  # held at least while frozen (>= 1.25 s)
+    assert s["sites_complete"]
+    # frozen past the 1 s lease, the slave was disconnected: what it sent meanwhile is missing,
+    # and the summary says so instead of pretending
+    assert s["complete"] == (s["telemetry_missing_ticks"] == 0)
+
+
+BAD = {
+    "malformed": ("[run\nduration_s = 1\n", "not valid TOML"),
+    "unknown_key": ("[run]\nduration = 1\n", "run.duration: unknown key"),
+    "wrong_type": ("[controller]\nsigma = 'fast'\n", "controller.sigma"),
+    "out_of_range": ("[network]\ndelay_max_s = -1\n", "network.delay_max_s"),
+    "missing_urdf": ("[robot]\nurdf = 'nope/robot.urdf'\n", "not found"),
+    "over_cap": ("[network]\ndelay_max_s = 0.05\nmodel = 'constant'\ndelay_s = 0.06\n",
+                 "exceeds the cap"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+@pytest.mark.parametrize("cmd", ["certify", "run"])
+def test_bad_configuration_is_one_line_exit_2(tmp_path, case, cmd):
+    text, expect = BAD[case]
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    p = teleop(cmd, str(f), check=False, timeout=60)
+    assert p.returncode == 2, p.stderr
+    err = [ln for ln in p.stderr.splitlines() if ln.strip() and "pybullet build time" not in ln]
+    assert "Traceback" not in p.stderr
+    assert len(err) == 1 and expect in err[0], err
+
+
+def test_broken_urdf_is_one_line_exit_2(tmp_path):
+    u = tmp_path / "broken.urdf"
+    u.write_text("<robot name='x'><link name='a'>")
+    f = tmp_path / "s.toml"
+    f.write_text(f"[robot]\nurdf = '{u}'\n")
+    p = teleop("certify", str(f), check=False, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert str(u) in p.stderr
+
+
+def test_uncertified_scenario_needs_the_flag(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text((SCENARIOS / "demo.toml").read_text().replace("D = 1.5", "D = 0.1"))
+    p = teleop("run", str(f), "--duration", "0.5", check=False, timeout=60)
+    assert p.returncode == 2 and "--allow-uncertified" in p.stderr
+    assert "Dbar" in p.stderr
+
+
+def test_endpoint_that_cannot_be_bound(tmp_path):
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    port = s.getsockname()[1]
+    try:
+        p = teleop("run", str(DEMO), "--duration", "0.5", "--listen", f"tcp/127.0.0.1:{port}",
+                   check=False, timeout=60)
+    finally:
+        s.close()
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr and f"127.0.0.1:{port}" in p.stderr
