@@ -15,7 +15,13 @@ import sys
 from netem.middleman import run_middleman
 from teleop import link
 from teleop.errors import TeleopError
-from teleop.run_cli import add_network_args, add_scenario_args, overrides_of, token_of
+from teleop.run_cli import (
+    add_network_args,
+    add_scenario_args,
+    apply_zenoh_config,
+    overrides_of,
+    token_of,
+)
 from teleop.scenario import load_scenario
 
 log = logging.getLogger("netem")
@@ -39,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="netem %(levelname)s %(message)s", stream=sys.stderr)
     stop = link.install_signal_handlers()
     try:
+        apply_zenoh_config(args)
         ls = load_scenario(args.scenario, overrides_of(args))
         run = ls.s.run
         specs = ls.s.network.channels(clock=run.clock, dt_s=run.dt_s,

@@ -77,6 +77,7 @@ def session_config(
     *,
     mode: Mode = "peer",
     lease_ms: int | None = None,
+    base_file: str | os.PathLike[str] | None = None,
 ) -> Any:
     """A zenoh.Config with explicit endpoints, multicast scouting and gossip off.
 
@@ -85,7 +86,16 @@ def session_config(
     """
     if mode not in ("peer", "client", "router"):
         raise ConfigError(f"zenoh mode {mode!r}: expected peer, client or router")
-    conf = zenoh.Config()
+    base_file = base_file or os.environ.get("TELEOP_ZENOH_CONFIG") or None
+    if base_file:
+        # a user's Zenoh config (TLS certificates, access control, ...); the endpoints, mode
+        # and scouting below still come from the command line
+        try:
+            conf = zenoh.Config.from_file(str(base_file))
+        except (zenoh.ZError, OSError) as exc:
+            raise ConfigError(f"zenoh config {base_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
     try:
         conf.insert_json5("mode", json.dumps(mode))
         # Always set listen explicitly: a peer's default is tcp/[::]:0 on every interface.

@@ -52,8 +52,19 @@ def add_network_args(p: argparse.ArgumentParser, *, listen_default: str | None =
     p.add_argument("--run-id", default="manual", help="run id shared by the three processes")
     p.add_argument("--token", default=None, help="run token shared by the three processes")
     p.add_argument("--token-file", default=None, help="read the run token from this file")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 config to start from (TLS, access control); endpoints "
+                        "and mode still come from the flags (also $TELEOP_ZENOH_CONFIG)")
     p.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
     p.add_argument("--quiet", action="store_true")
+
+
+def apply_zenoh_config(a: argparse.Namespace) -> None:
+    """--zenoh-config reaches every session of this process (and its children) via the env."""
+    if getattr(a, "zenoh_config", None):
+        if not Path(a.zenoh_config).is_file():
+            raise ConfigError(f"--zenoh-config {a.zenoh_config}: no such file")
+        os.environ["TELEOP_ZENOH_CONFIG"] = str(Path(a.zenoh_config).resolve())
 
 
 def overrides_of(a: argparse.Namespace) -> dict[str, Any]:
@@ -161,6 +172,7 @@ def site_main(role: str, argv: list[str] | None,
     # interval an arriving sample can wait that long behind a computing control loop.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
+        apply_zenoh_config(a)
         plan = load_plan(a)
         listen = a.listen or []
         connect = a.connect or ([] if listen else ["tcp/127.0.0.1:7447"])
@@ -239,6 +251,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from teleop.collect import Collector
     from teleop.link import free_port, open_session, wait_ready_file
 
+    apply_zenoh_config(a)
     plan = load_plan(a)
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
     token = secrets.token_hex(16)
@@ -355,6 +368,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
     from teleop.collect import Collector
     from teleop.link import install_signal_handlers, open_session
 
+    apply_zenoh_config(a)
     plan = load_plan(a)
     stop = install_signal_handlers()
     connect = a.connect or ["tcp/127.0.0.1:7447"]
@@ -412,6 +426,8 @@ def register(sub: Any) -> None:
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="where the middleman listens (default a free loopback port)")
     r.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")
+    r.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 config for all three processes (TLS, access control)")
     r.add_argument("--run-id", default=None, help="run id (default: a fresh one); the token "
                    "is always fresh and never leaves this host's processes")
     r.add_argument("--quiet", action="store_true")

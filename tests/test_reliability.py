@@ -306,3 +306,35 @@ def test_endpoint_that_cannot_be_bound(tmp_path):
         s.close()
     assert p.returncode == 2, p.stderr
     assert "Traceback" not in p.stderr and f"127.0.0.1:{port}" in p.stderr
+
+
+@pytest.mark.slow
+def test_run_over_zenoh_tls(tmp_path):
+    """All three processes over TLS on loopback with a CA the test makes (README recipe)."""
+    import shutil as _sh
+
+    if _sh.which("openssl") is None:
+        pytest.skip("openssl is not installed: cannot make test certificates")
+
+    def ssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=tmp_path, check=True, capture_output=True,
+                       timeout=60)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca-key.pem", "-out",
+        "ca.pem", "-days", "2", "-subj", "/CN=teleop-test-ca")
+    ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "srv.csr",
+        "-subj", "/CN=127.0.0.1")
+    (tmp_path / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
+    ssl("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
+        "-CAcreateserial", "-out", "cert.pem", "-days", "2", "-extfile", "ext.cnf")
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text("{ transport: { link: { tls: { root_ca_certificate: '%s', "
+                    "listen_private_key: '%s', listen_certificate: '%s' } } } }"
+                    % (tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"))
+    ep = f"tls/127.0.0.1:{link.free_port()}"
+    s = run_summary(tmp_path, DEMO, "--duration", "1", "--listen", ep, "--zenoh-config",
+                    str(conf), name="tls")
+    assert s["complete"] and s["ticks"] == 1000
+    # the transport changes nothing in lockstep: same trajectory as over plain TCP
+    ref = run_summary(tmp_path, DEMO, "--duration", "1", name="tcp")
+    assert s["trajectory_digest"] == ref["trajectory_digest"]
