@@ -12,7 +12,7 @@ $(BIN)/.installed: pyproject.toml
 	touch $@
 
 demo: $(BIN)/.installed
-	$(BIN)/teleop certify scenarios/demo.toml
+	$(BIN)/teleop run scenarios/demo.toml
 
 test: $(BIN)/.installed lint
 	$(BIN)/python -m pytest

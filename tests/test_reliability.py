@@ -310,7 +310,8 @@ def test_endpoint_that_cannot_be_bound(tmp_path):
 
 @pytest.mark.slow
 def test_run_over_zenoh_tls(tmp_path):
-    """All three processes over TLS on loopback with a CA the test makes (README recipe)."""
+    """All three processes over TLS on loopback with a CA the test makes, and access control
+    that allows only this run's keys (the README recipe)."""
     import shutil as _sh
 
     if _sh.which("openssl") is None:
@@ -328,12 +329,22 @@ def test_run_over_zenoh_tls(tmp_path):
     ssl("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
         "-CAcreateserial", "-out", "cert.pem", "-days", "2", "-extfile", "ext.cnf")
     conf = tmp_path / "zenoh.json5"
-    conf.write_text("{ transport: { link: { tls: { root_ca_certificate: '%s', "
-                    "listen_private_key: '%s', listen_certificate: '%s' } } } }"
-                    % (tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"))
+    tls = ("transport: { link: { tls: { root_ca_certificate: '%s', listen_private_key: '%s', "
+           "listen_certificate: '%s' } } }"
+           % (tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"))
+    # access control: deny everything but this run's keys (README recipe, subjects by interface)
+    acl = """access_control: { enabled: true, default_permission: "deny",
+      rules: [{ id: "run", permission: "allow", flows: ["ingress", "egress"],
+                messages: ["put", "delete", "declare_subscriber", "declare_queryable", "query",
+                           "reply", "liveliness_token", "declare_liveliness_subscriber",
+                           "liveliness_query"],
+                key_exprs: ["teleop/tls-run/**"] }],
+      subjects: [{ id: "local", interfaces: ["lo"] }],
+      policies: [{ rules: ["run"], subjects: ["local"] }] }"""
+    conf.write_text("{ %s, %s }" % (tls, acl))
     ep = f"tls/127.0.0.1:{link.free_port()}"
     s = run_summary(tmp_path, DEMO, "--duration", "1", "--listen", ep, "--zenoh-config",
-                    str(conf), name="tls")
+                    str(conf), "--run-id", "tls-run", name="tls")
     assert s["complete"] and s["ticks"] == 1000
     # the transport changes nothing in lockstep: same trajectory as over plain TCP
     ref = run_summary(tmp_path, DEMO, "--duration", "1", name="tcp")
