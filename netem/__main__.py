@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
                 token=token_of(args), seed=run.seed, clock=run.clock, dt_s=run.dt_s,
                 n_ticks=run.n_ticks, ready_file=args.ready_file, stop_flag=stop,
                 hello_timeout_s=args.hello_timeout_s, spin_s=args.spin_us * 1e-6,
-                observers=args.observers)
+                observers=args.observers,
+                # lockstep: a vanished site's samples are all in already (the horizon waits on
+                # them), so judge it at once; wall: let in-flight samples be counted first
+                grace_s=0.1 if run.clock == "lockstep" else 0.5)
     except TeleopError as exc:
         print(f"netem: error: {exc}", file=sys.stderr)
         return exc.exit_code

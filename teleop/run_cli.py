@@ -220,9 +220,20 @@ class Child:
                 return line.strip()
         return ""
 
+    def frozen(self) -> bool:
+        """Stopped (SIGSTOP, a debugger): it cannot act on SIGTERM until continued."""
+        try:
+            stat = Path(f"/proc/{self.proc.pid}/stat").read_text()
+        except OSError:
+            return False
+        return stat.rsplit(")", 1)[-1].split()[0] in ("T", "t")
+
     def terminate(self) -> None:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            if self.frozen():
+                self.proc.kill()  # a frozen peer has been declared lost: no grace to wait for
+            else:
+                self.proc.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
         if self.proc.poll() is None:

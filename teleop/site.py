@@ -263,6 +263,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "deadline_miss_fraction": (pacer.overruns / max(1, k)) if pacer else 0.0,
             "overruns": pacer.overruns if pacer else 0,
             "used_samples": inbox.used,
+            "t0_monotonic_ns": t0_local_ns,  # tick k was due at t0 + k dt on this host
             "lockstep_wait_s": wait_s,
             "hold_events": guard.events,
             "hold_ticks": guard.ticks,
