@@ -156,7 +156,8 @@ def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]]
         timing[s] = {k: f.get(k) for k in ("period_p50_s", "period_p99_s", "period_p999_s",
                                             "deadline_miss_fraction", "overruns",
                                             "wall_time_s", "lockstep_wait_s", "ticks",
-                                            "t0_monotonic_ns")}
+                                            "t0_monotonic_ns", "clock_offset_ns",
+                                            "clock_offset_uncertainty_ns")}
     out = summarize(view, plan, network=network, timing=timing)
     out["safe_hold"] = {s: {"ticks": finals.get(s, {}).get("hold_ticks", 0),
                             "events": finals.get(s, {}).get("hold_events", [])} for s in sites}

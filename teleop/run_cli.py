@@ -263,6 +263,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     from teleop.link import free_port, open_session, wait_ready_file
 
     apply_zenoh_config(a)
+    if a.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError("--gui needs a display (DISPLAY or WAYLAND_DISPLAY is not set); "
+                          "on a headless host use --serve to watch in a browser")
     plan = load_plan(a)
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
     token = secrets.token_hex(16)
@@ -274,6 +277,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     common = ["--run-id", run_id, "--token-file", str(tok_file), "--quiet"]
     if a.allow_uncertified:
         common.append("--allow-uncertified")
+    site_extra = ["--gui"] if a.gui else []
     scen = scenario_args_of(a)
     children: list[Child] = []
     interrupted = threading.Event()
@@ -291,7 +295,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             try:
                 for role in ("master", "slave"):
                     children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
-                                                 *common], work))
+                                                 *common, *site_extra], work))
                 status = _supervise(children, col, plan, interrupted, quiet=a.quiet)
                 if status != EXIT_OK:
                     return status
@@ -442,6 +446,8 @@ def register(sub: Any) -> None:
     r.add_argument("--run-id", default=None, help="run id (default: a fresh one); the token "
                    "is always fresh and never leaves this host's processes")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--gui", action="store_true",
+                   help="a PyBullet window per site (needs a display)")
     add_recording_args(r)
     r.set_defaults(fn=cmd_run)
     w = sub.add_parser("watch", help="observe a run started by hand and print its summary "

@@ -139,20 +139,21 @@ def _wait_start(opts: SiteOptions, hello: link.Publisher, ctl: link.Mailbox,
                    f"(is `teleop netem` running and reachable at {opts.connect or opts.listen}?)")
 
 
-def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> int:
-    """Offset of the middleman's monotonic clock from ours (0 on one host, measured anyway)."""
+def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> link.ClockOffset:
+    """Offset of the middleman's monotonic clock from ours (0 on one host, measured anyway);
+    its uncertainty is half the best round trip."""
     try:
         off = link.measure_clock_offset(ses, keys, run=opts.run_id, token=opts.token, n=8)
     except TimeoutError:
         log(opts, "clock sync: no reply; assuming a shared clock (same host)")
-        return 0
+        return link.ClockOffset(offset_ns=0, rtt_ns=-1, samples=0)
     log(opts, f"clock offset to the middleman {off.offset_ns / 1e6:+.3f} ms "
               f"(+- {off.rtt_ns / 2e6:.3f} ms, best of {off.samples} round trips)")
-    return off.offset_ns
+    return off
 
 
 def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.Start,
-          offset_ns: int, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
+          offset: link.ClockOffset, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
           tx: link.Publisher, tele: link.Publisher, stop: threading.Event) -> int:
     role = opts.role
     dt = plan.dt_s
@@ -165,7 +166,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     src = other(role)
     run, tok = opts.run_id, opts.token
     horizon = start.min_ticks.get(_direction_in(role), 1) - 1
-    t0_local_ns = start.t0_ns - offset_ns
+    t0_local_ns = start.t0_ns - offset.offset_ns
     pacer = None if lockstep else Pacer(t0_local_ns, dt)
     peer_keys = [link.Keys(run).alive(r) for r in ("netem", src)]
     wall0 = time.monotonic()
@@ -264,6 +265,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "overruns": pacer.overruns if pacer else 0,
             "used_samples": inbox.used,
             "t0_monotonic_ns": t0_local_ns,  # tick k was due at t0 + k dt on this host
+            "clock_offset_ns": offset.offset_ns,
+            "clock_offset_uncertainty_ns": offset.rtt_ns // 2 if offset.rtt_ns >= 0 else None,
             "lockstep_wait_s": wait_s,
             "hold_events": guard.events,
             "hold_ticks": guard.ticks,
