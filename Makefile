@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test test-quick lint bench dashboards clean
+.PHONY: demo test test-quick lint results clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +19,9 @@ test: $(BIN)/.installed lint
 
 test-quick: $(BIN)/.installed
 	$(BIN)/python -m pytest -m 'not slow'
+
+results: $(BIN)/.installed
+	$(BIN)/python -m experiments --jobs 2
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

@@ -8,16 +8,20 @@ Protocol (keys in `teleop.link.Keys`):
    n_ticks; min_ticks per direction), repeated every 50 ms until both sites' first samples came
    (a subscription can reach us after the hello that followed it; sites ignore repeats).
 4. Per direction, every sample on `*/tx` is validated (`teleop.wire`), decided (`Channel`) and
-   recorded, then delivered on `*/rx`:
+   recorded, then delivered on `*/rx`. This happens on Zenoh's receive thread as the sample
+   arrives (`link.Listener`): no queue and no hand-over to the main thread per message.
    - wall: each copy at `t0 + t_send + d` by the release thread (a Condition wait with the
-     timer slack lowered to 1 ns, then a spin over the last `spin_s`; FACTS: asyncio timers are
-     ~1 ms coarse). A copy already late is released at once and counted (`late_on_arrival`).
+     timer slack lowered to 1 ns, then a short adaptive spin of at most `spin_s`; FACTS:
+     asyncio timers are ~1 ms coarse). A copy already late is counted (`late_on_arrival`) and
+     released at once, by the receiving thread itself when nothing of its direction is queued.
    - lockstep: at once, one deliver message per sample with every copy's
      `release_tick = seq + ticks(d)` and `horizon = seq + min_ticks`. Samples of one stream come
      in seq order over one reliable link, so every later sample j' > seq has
      `release_tick >= j' + min_ticks > horizon`: the horizon never lies. A lost sample still
      sends a deliver message (no copies) so that the horizon advances. Before any sample a site
-     may assume `horizon = min_ticks - 1`. The send time used is `seq * dt_s`.
+     may assume `horizon = min_ticks - 1`. The send time used is `seq * dt_s`. A `samples`
+     batch (consecutive samples of one site) is decided row by row the same way and answered
+     with one `delivers` message whose horizon is that of its last row.
 5. Record batches go out on `net/<dir>` every `batch_period_s`; at the end, a final `netstats`.
 6. Exit on a valid `ctl/stop`, on the stop flag (SIGTERM), or when the sites' tokens are gone:
    0 when both sites sent all `n_ticks` samples (or stop came), 3 (peer lost) when a site
@@ -43,6 +47,7 @@ from typing import Any
 
 from netem.models import Channel, direction_seed, ticks
 from teleop import link, wire
+from teleop.clock import AdaptiveSpin
 from teleop.errors import ConfigError, PeerLost
 from teleop.netconfig import DIRECTIONS, ChannelSpec, Direction
 
@@ -209,9 +214,11 @@ class _Due:
 class ReleaseThread(threading.Thread):
     """Publishes scheduled deliver messages at their release time (wall mode).
 
-    Waits on a Condition until `spin_s` before the earliest release (with the thread's timer
-    slack lowered to 1 ns), then spins on `time.monotonic_ns()`. A message scheduled for the
-    past is published at once.
+    Waits on a Condition until a spin before the earliest release (with the thread's timer
+    slack lowered to 1 ns), then spins on `time.monotonic_ns()`. The spin adapts
+    (`teleop.clock.AdaptiveSpin`): just over the recent worst oversleep of the wait, at most
+    `spin_s`; a fixed 200 us per release at 2 kHz is ~40 % of a core. A message scheduled for
+    the past is published at once.
     """
 
     def __init__(
@@ -224,20 +231,42 @@ class ReleaseThread(threading.Thread):
         super().__init__(name="netem-release", daemon=True)
         self._publish = publish
         self._on_release = on_release
-        self._spin_ns = int(spin_s * 1e9)
+        self.spin = AdaptiveSpin(spin_s)
         self._heap: list[_Due] = []
         self._cond = threading.Condition()
         self._stopping = False
         self._order = itertools.count()
+        # copies of each direction scheduled and not yet published (in the heap or in flight)
+        self._queued: Counter[Direction] = Counter()
         self.timer_slack_lowered = False
         self.error: BaseException | None = None
+        self.cpu_s = 0.0  # this thread's CPU time, set when it ends
+        self.inline = 0  # copies published by `schedule` itself (due, nothing queued before)
 
     def schedule(self, release_ns: int, direction: Direction, seq: int, payload: bytes) -> None:
-        item = _Due(release_ns, next(self._order), direction, seq, payload, time.monotonic_ns())
+        """Queue one copy; a copy already due is published at once by the caller's thread when
+        nothing of its direction is queued or in flight (same order, one thread hop less)."""
+        now = time.monotonic_ns()
+        item = _Due(release_ns, next(self._order), direction, seq, payload, now)
         with self._cond:
-            heapq.heappush(self._heap, item)
-            if self._heap[0] is item:  # a new earliest release: shorten the current wait
-                self._cond.notify()
+            inline = release_ns <= now and not self._queued[direction] and not self._stopping
+            if not inline:
+                self._queued[direction] += 1
+                heapq.heappush(self._heap, item)
+                if self._heap[0] is item:  # a new earliest release: shorten the current wait
+                    self._cond.notify()
+        if inline:
+            self.inline += 1
+            self._release(item)
+
+    def _release(self, item: _Due) -> None:
+        self._publish(item.direction, item.payload)
+        t_pub = time.monotonic_ns()
+        late_s = (t_pub - item.release_ns) / 1e9
+        # The thread's own share: a copy that arrived after its release time cannot be
+        # released before it arrived.
+        own_s = (t_pub - max(item.release_ns, item.enqueued_ns)) / 1e9
+        self._on_release(item.direction, item.seq, late_s, own_s)
 
     def pending(self) -> dict[Direction, int]:
         with self._cond:
@@ -255,9 +284,11 @@ class ReleaseThread(threading.Thread):
             self._loop()
         except BaseException as exc:  # surfaced by the main loop
             self.error = exc
+        finally:
+            self.cpu_s = time.thread_time()
 
     def _loop(self) -> None:
-        spin = self._spin_ns
+        spin = self.spin
         while True:
             with self._cond:
                 while not self._stopping:
@@ -265,9 +296,12 @@ class ReleaseThread(threading.Thread):
                         self._cond.wait(0.1)
                         continue
                     left = self._heap[0].release_ns - time.monotonic_ns()
-                    if left <= spin:
+                    if left <= spin.ns:
                         break
-                    self._cond.wait((left - spin) / 1e9)
+                    wake = self._heap[0].release_ns - spin.ns
+                    # woken early by a new earliest release: no oversleep to learn from
+                    if not self._cond.wait((left - spin.ns) / 1e9):
+                        spin.observe(time.monotonic_ns() - wake)
                 if self._stopping:
                     return
                 due_ns = self._heap[0].release_ns
@@ -279,13 +313,9 @@ class ReleaseThread(threading.Thread):
                 while self._heap and self._heap[0].release_ns <= now:
                     ready.append(heapq.heappop(self._heap))
             for item in ready:
-                self._publish(item.direction, item.payload)
-                t_pub = time.monotonic_ns()
-                late_s = (t_pub - item.release_ns) / 1e9
-                # The thread's own share: a copy that arrived after its release time cannot be
-                # released before it arrived.
-                own_s = (t_pub - max(item.release_ns, item.enqueued_ns)) / 1e9
-                self._on_release(item.direction, item.seq, late_s, own_s)
+                self._release(item)
+                with self._cond:
+                    self._queued[item.direction] -= 1
 
 
 class _Dir:
@@ -302,8 +332,8 @@ class _Dir:
         run_id: str,
         token: str,
         n_dof: int | None,
-        wakeup: threading.Event,
         lockstep: bool,
+        on_sample: Callable[[_Dir, bytes], None],
     ) -> None:
         self.direction = direction
         self.src = _SRC[direction]
@@ -312,18 +342,44 @@ class _Dir:
         self.inbox = wire.Inbox(run=run_id, token=token, n=n_dof, src=self.src)
         self.stats = DirectionStats()
         self.batch = RecordBatch(direction, lockstep)
-        self.mailbox = link.Mailbox(session, keys.tx(direction), wakeup=wakeup)
         self.pub_rx = link.Publisher(session, keys.rx(direction), priority=link.PRIORITY_SAMPLES)
         self.pub_net = link.Publisher(
             session, keys.net(direction), priority=link.PRIORITY_TELEMETRY
         )
+        # Samples are handled on Zenoh's receive thread as they arrive (decided, then published
+        # or scheduled): no queue and no wakeup of the main thread per message. Before the run
+        # starts they are held, and handled in arrival order once it has (`begin`).
+        self._on_sample = on_sample
+        self._lock = threading.Lock()
+        self._started = False
+        self._early: list[bytes] = []
+        self.listener = link.Listener(session, keys.tx(direction), self._handle)
+
+    def _handle(self, buf: bytes) -> None:
+        with self._lock:
+            if self._started:
+                self._on_sample(self, buf)
+            else:
+                self._early.append(buf)
+
+    def begin(self) -> None:
+        with self._lock:
+            self._started = True
+            early, self._early = self._early, []
+            for buf in early:
+                self._on_sample(self, buf)
+
+    def stop_receiving(self) -> None:
+        self.listener.close()
+        with self._lock:  # a sample being handled finishes first; later ones are dropped
+            self._started = False
 
     @property
     def newest_seq(self) -> int:
         return self.inbox.newest.get(self.src, -1)
 
     def close(self) -> None:
-        self.mailbox.close()
+        self.listener.close()
         self.pub_rx.close()
         self.pub_net.close()
 
@@ -433,6 +489,7 @@ class _Middleman:
         self.future_tolerance_s = future_tolerance_s
         self.wakeup = threading.Event()
         self.t0_ns = 0
+        self._cpu0 = time.process_time()
         self.last_stats: dict[str, dict[str, Any]] = {}
         self._closers: list[Callable[[], None]] = []
 
@@ -458,8 +515,8 @@ class _Middleman:
                     run_id=run_id,
                     token=token,
                     n_dof=n_dof,
-                    wakeup=self.wakeup,
                     lockstep=lockstep,
+                    on_sample=self._on_sample,
                 )
             )
         self.token_alive = self._own(link.Token(session, keys.alive("netem")))
@@ -528,6 +585,7 @@ class _Middleman:
             min_ticks={d: self.dirs[d].channel.min_ticks for d in DIRECTIONS},
         )
         self.pub_start.put(start_msg)
+        self._cpu0 = time.process_time()
         log.info("start published: t0_ns=%d clock=%s", self.t0_ns, self._clock_name)
         if self.release is not None:
             self.release.start()
@@ -587,17 +645,21 @@ class _Middleman:
 
     def _loop(self, start_msg: bytes, *, grace_s: float, batch_period_s: float) -> int:
         gone_since: dict[str, float] = {}
+        last_seq: dict[str, int] = {}
         next_batch = time.monotonic() + batch_period_s
         next_start = time.monotonic() + 0.05
         start_repeats = True
+        for d in self.dirs.values():
+            d.begin()
         while True:
             self.wakeup.wait(0.02)
             self.wakeup.clear()
-            for d in self.dirs.values():
-                for buf in d.mailbox.drain():
-                    self._on_sample(d, buf)
             if self.release is not None and self.release.error is not None:
                 raise RuntimeError("release thread failed") from self.release.error
+            for d in self.dirs.values():
+                if d.listener.error is not None:
+                    raise RuntimeError(f"{d.direction}: handling a sample failed "
+                                       f"({d.listener.errors} times)") from d.listener.error
             now = time.monotonic()
             if start_repeats:
                 if all(d.newest_seq >= 0 for d in self.dirs.values()):
@@ -611,13 +673,17 @@ class _Middleman:
             if self._stop_requested():
                 return EXIT_OK
             # Liveliness: judge a vanished site after a grace period, so that samples still in
-            # flight when its token went away are counted first.
+            # flight when its token went away are counted first. While its samples are still
+            # being taken in (a site that finished ahead in lockstep leaves a queue behind), the
+            # grace starts again: only a silent vanished site is lost.
             for role in wire.ROLES:
                 key = self.keys.alive(role)
+                seq = self._dir_from(role).newest_seq
                 if self.peers.is_alive(key):
                     gone_since.pop(role, None)
-                else:
-                    gone_since.setdefault(role, now)
+                elif role not in gone_since or seq != last_seq.get(role):
+                    gone_since[role] = now
+                last_seq[role] = seq
             judged = {r: t for r, t in gone_since.items() if now - t >= grace_s}
             for lost_role in judged:
                 # lockstep cannot go on without a site; in wall time the survivor holds safely
@@ -648,10 +714,14 @@ class _Middleman:
 
     def _on_sample(self, d: _Dir, buf: bytes) -> None:
         t_recv = (time.monotonic_ns() - self.t0_ns) / 1e9
-        if self.lockstep:
-            s = d.inbox.receive(buf)
-        else:
-            s = d.inbox.receive(buf, now_s=t_recv, future_tolerance_s=self.future_tolerance_s)
+        msg = wire.decode_uplink(
+            buf, run=self.run_id, token=self.token, n=d.inbox.n, src=d.src,
+            now_s=None if self.lockstep else t_recv, future_tolerance_s=self.future_tolerance_s,
+        )
+        if isinstance(msg, wire.SampleBatch):
+            self._on_batch(d, msg, t_recv)
+            return
+        s = d.inbox.admit(msg)
         if isinstance(s, wire.Reject):
             d.stats.rejected[s.reason] += 1
             d.batch.add_reject(s.reason)
@@ -675,6 +745,10 @@ class _Middleman:
             )
             d.stats.released += len(delays)
             return
+        self._schedule_wall(d, s, buf, t_recv)
+
+    def _schedule_wall(self, d: _Dir, s: wire.Sample, buf: bytes, t_recv: float) -> None:
+        """Wall clock: decide the copies of one sample and hand them to the release thread."""
         assert self.release is not None
         t_send = s.t
         delays = d.channel.decide(s.seq, t_send)
@@ -691,6 +765,54 @@ class _Middleman:
             )
             self.release.schedule(release_ns, d.direction, s.seq, payload)
 
+    def _on_batch(self, d: _Dir, b: wire.SampleBatch, t_recv: float) -> None:
+        """A site's batch of consecutive samples: each row is decided as a single sample would
+        be; in lockstep one `delivers` answers the whole batch (horizon: the last row's)."""
+        rows = b.samples(now_s=None if self.lockstep else t_recv,
+                         future_tolerance_s=self.future_tolerance_s)
+        dt = self.dt_s
+        idx: list[int] = []
+        rts_out: list[int] = []
+        delays_out: list[float] = []
+        last = -1
+        for i, row in enumerate(rows):
+            s = d.inbox.admit(row)
+            if isinstance(s, wire.Reject):
+                d.stats.rejected[s.reason] += 1
+                d.batch.add_reject(s.reason)
+                continue
+            d.stats.received += 1
+            if not self.lockstep:
+                self._schedule_wall(d, s, wire.encode_sample(s, run=self.run_id,
+                                                             token=self.token), t_recv)
+                continue
+            t_send = s.seq * dt
+            delays = d.channel.decide(s.seq, t_send)
+            rts = [s.seq + ticks(x, dt) for x in delays]
+            d.stats.decided([float(r) for r in rts])
+            d.stats.delays_s.extend(delays)
+            d.batch.add(s.seq, t_send, t_recv, delays, rts)
+            idx.extend([i] * len(rts))
+            rts_out.extend(rts)
+            delays_out.extend(delays)
+            last = s.seq
+        if not self.lockstep or last < 0:
+            return
+        if idx == list(range(len(b))):  # every row once: forward the columns as they came
+            q_raw, qd_raw = b.q_raw, b.qd_raw
+        else:
+            q_raw = b.q[idx].astype("<f8").tobytes()
+            qd_raw = b.qd[idx].astype("<f8").tobytes()
+        d.pub_rx.put(
+            wire.encode_delivers(
+                run=self.run_id, token=self.token, src=d.src,
+                seq=[b.seq0 + i for i in idx], t=[b.t[i] for i in idx],
+                release_tick=rts_out, delay_s=delays_out, q=q_raw, qd=qd_raw,
+                horizon=last + d.channel.min_ticks,
+            )
+        )
+        d.stats.released += len(idx)
+
     def _flush_batches(self) -> None:
         for d in self.dirs.values():
             rec = d.batch.take()
@@ -699,6 +821,9 @@ class _Middleman:
                     d.pub_net.put(wire.encode_netrec(run=self.run_id, token=self.token, rec=rec))
 
     def _finish(self) -> None:
+        for d in self.dirs.values():
+            d.stop_receiving()
+        cpu_s = time.process_time() - self._cpu0
         pending: dict[Direction, int] = {d: 0 for d in DIRECTIONS}
         if self.release is not None:
             self.release.stop()
@@ -719,6 +844,11 @@ class _Middleman:
                 fifo_raised=d.channel.fifo_raised,
                 cap_dominated=d.channel.cap_dominated,
                 timer_slack_lowered=bool(self.release and self.release.timer_slack_lowered),
+                # CPU of the whole process from the start (both directions) and of the release
+                # thread; copies published at once by the receiving thread (already due)
+                cpu_s=cpu_s,
+                release_thread_cpu_s=self.release.cpu_s if self.release else 0.0,
+                released_inline=self.release.inline if self.release else 0,
             )
             with contextlib.suppress(Exception):
                 d.pub_net.put(

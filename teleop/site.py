@@ -112,7 +112,11 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             start = _wait_start(opts, hello, ctl, stopbox, stop)
             if start is None:
                 return 130
-            return _loop(plan, opts, rb, agent, start, offset, rx, stopbox, watch, tx, tele, stop)
+            status = _loop(plan, opts, rb, agent, start, offset, rx, stopbox, watch, tx, tele,
+                           stop)
+            if status == 0:
+                _linger(token, watch, stopbox, stop, keys, opts.role)
+            return status
         finally:
             for c in reversed(closers):
                 c.close()
@@ -275,6 +279,28 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     if status == 0:
         log(opts, f"done: {k} ticks in {time.monotonic() - wall0:.2f} s")
     return status
+
+
+LINGER_MAX_S = 30.0
+
+
+def _linger(token: link.Token, watch: link.PeerWatch, stopbox: StopSignal,
+            stop: threading.Event, keys: link.Keys, role: Site) -> None:
+    """After the last tick: withdraw the liveliness token ("done") but stay connected until
+    the other site is done too.
+
+    Closing a Zenoh session drops what is still queued to send, and in lockstep a site may
+    finish up to its lookahead ahead of the other one: leaving at once would lose its last
+    samples (and the middleman would judge it lost short of the end). The other site's token
+    going away (it is done, or died), the middleman's, a stop or a signal end the wait.
+    """
+    token.close()
+    others = [keys.alive(other(role)), keys.alive("netem")]
+    deadline = time.monotonic() + LINGER_MAX_S
+    while time.monotonic() < deadline and not stop.is_set() and not stopbox.reason():
+        if any(not watch.is_alive(key) for key in others):
+            return
+        time.sleep(0.02)
 
 
 class StopSignal:

@@ -1,0 +1,618 @@
+"""Write ``docs/results.md`` and ``docs/img/results/*.png`` from the experiments' results tables.
+
+Every number in the document is read from ``experiments/results/<name>/results.json`` (the table
+``teleop sweep`` writes) or computed from the certificate (``teleop certify``) of a scenario
+named in the text; nothing is typed in by hand. Called by ``python -m experiments``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from teleop.report_cli import FIGURES, Report, fmt, label_of, markdown_table
+
+Row = dict[str, Any]
+HERE = Path(__file__).resolve().parent
+
+
+def _n(x: Any) -> float:
+    try:
+        return float(x) if x is not None and not isinstance(x, bool) else math.nan
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _ok(rows: Iterable[Row]) -> list[Row]:
+    return [r for r in rows if r.get("status") in ("ok", "incomplete")]
+
+
+def _g(x: float, digits: int = 3) -> str:
+    if not math.isfinite(x):
+        return str(x)
+    return f"{x:.{digits}g}"
+
+
+def _max(rows: Iterable[Row], col: str) -> float:
+    v = [_n(r.get(col)) for r in rows]
+    v = [x for x in v if math.isfinite(x)]
+    return max(v) if v else math.nan
+
+
+def _min(rows: Iterable[Row], col: str) -> float:
+    v = [_n(r.get(col)) for r in rows]
+    v = [x for x in v if math.isfinite(x)]
+    return min(v) if v else math.nan
+
+
+def _sum(rows: Iterable[Row], col: str) -> int:
+    return int(sum(_n(r.get(col)) for r in rows if math.isfinite(_n(r.get(col)))))
+
+
+class Doc:
+    def __init__(self, docs: Path) -> None:
+        self.docs = docs
+        self.img = docs / "img" / "results"
+        self.lines: list[str] = []
+
+    def p(self, *text: str) -> None:
+        self.lines.append(" ".join(t.strip() for t in text))
+        self.lines.append("")
+
+    def figure(self, rep: Report, name: str, cfg: Mapping[str, Any]) -> str:
+        path = self.img / f"{name}.png"
+        cap = FIGURES[str(cfg["kind"])](rep, cfg, path)
+        rel = path.relative_to(self.docs)
+        self.lines += [f"![{cfg.get('title', name)}]({rel.as_posix()})", "", f"*{cap}*", ""]
+        return cap
+
+    def table(self, rows: Sequence[Row], cols: Sequence[str],
+              label: Callable[[Mapping[str, Any]], str] | None = None) -> None:
+        bad = [r for r in rows if r.get("status") not in ("ok", "incomplete")]
+        if bad:
+            self.p("**Cells without a result:**", "; ".join(
+                f"{r.get('name')}: {r.get('status')} ({r.get('message') or 'no message'}; "
+                f"scenario `cells/{r.get('key')}/scenario.toml`)" for r in bad) + ".")
+        self.lines += [markdown_table(rows, cols, label), ""]
+
+
+def _verdict(ok: bool) -> str:
+    return "**holds**" if ok else "**does not hold**"
+
+
+def _src(results: Path, name: str) -> str:
+    return f"`{(results / name / 'results.csv').relative_to(HERE.parent).as_posix()}`" \
+        if results.is_relative_to(HERE.parent) else f"`{results / name / 'results.csv'}`"
+
+
+# --------------------------------------------------------------------------------------------
+
+def _spread(rep: Report, rows: Sequence[Row]) -> float:
+    """Largest difference between the error series of the rows, tick by tick."""
+    import numpy as np
+
+    errs = [s["err"] for r in rows if (s := rep.series(r["key"])) is not None]
+    if len(errs) < 2:
+        return math.nan
+    n = min(len(e) for e in errs)
+    a = np.stack([e[:n] for e in errs])
+    return float(np.max(a.max(axis=0) - a.min(axis=0)))
+
+
+def _at_start(rows: Sequence[Row]) -> bool:
+    """The error and V are largest at t = 0 in every row."""
+    return bool(rows) and all(
+        math.isclose(_n(r.get("error.max")), _n(r.get("error.initial")), rel_tol=1e-9)
+        and math.isclose(_n(r.get("V.max")), _n(r.get("bounds.V0")), rel_tol=1e-9)
+        for r in rows)
+
+
+def e1(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e1_confinement")
+    rows = _ok(rep.rows)
+    cert = [r for r in rows if r.get("bounds.feasible")]
+    env = _sum(cert, "violations.envelope_ticks")
+    si = _sum(cert, "violations.outside_S_I_ticks")
+    vo = _sum(cert, "violations.V_over_bound_ticks")
+    age = _sum(cert, "violations.age_over_dbar_ticks")
+    doc.p(f"## {rep.title}")
+    doc.p("**Claim** (Theorem 2 and Corollary 2, corrected constants): with certified gains, for "
+          "every delay with 0 <= d(t) <= dbar, ‖q_m − q_s‖ stays under the envelope "
+          "sqrt(6/p′ (e^{−κt} V0 + τ²/(4κω))) at every t, hence in S_I, and V(t) stays under "
+          "e^{−κt} V0 + τ²/(4κω) (eq. 61).")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""),
+          f"{len(rep.rows)} cells ({len({r.get('variant') for r in rep.rows})} delay models × "
+          f"dbar ∈ {{{', '.join(_g(d * 1000) for d in sorted({_n(r.get('dbar_m2s_s')) for r in rep.rows}))}}} ms), "  # noqa: E501
+          f"{len(cert)} of them certified, {_g(_max(rep.rows, 'duration_s'))} s each at 1 kHz, "
+          "lockstep.")
+    doc.p("**Measured.**",
+          f"Over the {len(cert)} certified cells: {env} ticks over the envelope, {si} ticks "
+          f"outside S_I, {vo} ticks with V over its bound, {age} ticks where the held sample's "
+          f"age (+ one tick) exceeded dbar. The error came closest to the envelope at "
+          f"{_g(_max(cert, 'm.err_over_envelope_max'))} of it, and V closest to its bound at "
+          f"{_g(_max(cert, 'V.max_ratio_to_bound'))} of it"
+          + (" (in every cell the error and V are largest at t = 0, where the start offset "
+             "sets V0)" if _at_start(cert) else "")
+          + ". The largest age at use was "
+          f"{_g(_max(cert, 'delay.m2s.max_s'))} s (m→s) and "
+          f"{_g(_max(cert, 'delay.s2m.max_s'))} s (s→m). After the operator let go, the error "
+          f"peaked at {_g(_max(cert, 'error.max_after_release'))} rad against "
+          f"r_A = {_g(_min(cert, 'bounds.r_A'))} rad.")
+    doc.p("**Verdict:** the claim", _verdict(env == 0 and si == 0 and vo == 0 and len(cert) > 0),
+          "on every certified cell. The bounds are far from tight here: the error never came "
+          "within a factor "
+          f"{_g(1 / _max(cert, 'm.err_over_envelope_max'), 2)} of the envelope.")
+    doc.table(rep.rows, ["dbar_m2s_s", "model_m2s", "delay.m2s.max_s", "error.max",
+                         "m.err_over_envelope_max", "bounds.r_I", "violations.envelope_ticks",
+                         "violations.outside_S_I_ticks", "violations.V_over_bound_ticks",
+                         "V.max_ratio_to_bound", "violations.age_over_dbar_ticks"],
+              lambda r: str(r.get("variant")))
+    for d in (0.05, 0.1):
+        spread = _spread(rep, [r for r in rows if _n(r.get("dbar_m2s_s")) == d])
+        doc.figure(rep, f"e1_timeseries_dbar{int(d * 1000)}ms", {
+            "kind": "timeseries", "cells": {"dbar_m2s_s": d}, "log": True, "V": True,
+            "paper_envelope": True, "legend": "lower left",
+            "title": f"Confinement at dbar = {d * 1000:g} ms: six delay models, certified gains",
+            "caption": f"dbar = {d * 1000:g} ms. Top: ‖q_m − q_s‖ for each delay model (log "
+                       "scale) under the envelope (black dashed; the paper's printed envelope "
+                       "dotted), in the S_I (green) and S_A (blue) bands. Bottom: V(t) under "
+                       "its bound e^{−κt}V0 + τ²/(4κω). The six curves lie on top of each "
+                       f"other: they differ by at most {_g(spread, 2)} rad at any tick of the "
+                       "stored series (100 Hz)."})
+    doc.figure(rep, "e1_sup_after_release", {
+        "kind": "sup_vs_bound", "label": "name",
+        "title": "Sup error after the release against r_A (12 cells)",
+        "caption": "Bars: the largest ‖q_m − q_s‖ after the operator let go (t ≥ 5 s); red: "
+                   "r_A (corrected, eq. 60 with 3/(2p′κω)); grey: r_A as printed. Labels: "
+                   "measured / r_A."})
+
+
+def e2(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e2_decay")
+    rows = _ok(rep.rows)
+    doc.p(f"## {rep.title}")
+    doc.p("**Claim:** with zero input (the operator has let go, free space) eq. 57 gives "
+          "V(t) ≤ V(t_r) e^{−κ(t − t_r)} after the release time t_r, so V decays at least at "
+          "rate κ, and ‖q_m − q_s‖ ≤ sqrt(6V/p′) at least at rate κ/2.")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""),
+          f"{len(rows)} runs ({len({_n(r.get('bounds.kappa')) for r in rows})} values of κ × "
+          f"{len({r.get('seed') for r in rows})} seeds), walk delay up to dbar = "
+          f"{_g(_max(rows, 'dbar_m2s_s') * 1000)} ms.")
+    worst = _max(rows, "m.decay.V_ratio_to_guarantee_max")
+    lines = []
+    for k in sorted({_n(r.get("bounds.kappa")) for r in rows}):
+        kr = [r for r in rows if _n(r.get("bounds.kappa")) == k]
+        lines.append(f"κ = {_g(k)}/s: fitted V rate {_g(_min(kr, 'm.decay.V_rate_fit'))}–"
+                     f"{_g(_max(kr, 'm.decay.V_rate_fit'))}/s, slowest "
+                     f"{_g(_min(kr, 'm.decay.V_rate_min'))}/s, error rate "
+                     f"{_g(_min(kr, 'm.decay.err_rate_fit'))}–"
+                     f"{_g(_max(kr, 'm.decay.err_rate_fit'))}/s (κ/2 = {_g(k / 2)})")
+    slow = [r for r in rows if _n(r.get("m.decay.V_rate_min")) < _n(r.get("bounds.kappa"))]
+    doc.p("**Measured:**", "; ".join(lines) + ".",
+          f"The largest value of V(t)/(V(t_r) e^{{−κ(t−t_r)}}) over all runs and all t ≥ t_r "
+          f"is {_g(worst, 4)} (1 at t = t_r itself). The fit is a least-squares line through "
+          "log V from t_r until V falls to 10⁻⁶ V(t_r) (10⁻³ for the error); the slowest rate "
+          "is min over t ≥ t_r + 0.2 s of −ln(V/V(t_r))/(t − t_r).")
+    ratios = [_n(r.get("m.decay.V_rate_fit")) / _n(r.get("bounds.kappa")) for r in rows]
+    ks = sorted({_n(r.get("bounds.kappa")) for r in rows})
+    lo_k = [r for r in rows if _n(r.get("bounds.kappa")) == ks[0]] if ks else []
+    hi_k = [r for r in rows if _n(r.get("bounds.kappa")) == ks[-1]] if ks else []
+    doc.p("**Verdict:** the claim", _verdict(worst <= 1 + 1e-6 and not slow and len(rows) > 0),
+          "in every run. The measured decay is much faster than the guarantee: per run, the "
+          f"fitted V rate is {_g(min(ratios), 2)}× to {_g(max(ratios), 2)}× κ. From κ = "
+          f"{_g(ks[0])} to {_g(ks[-1])}/s the fitted rate only moves from "
+          f"{_g(_min(lo_k, 'm.decay.V_rate_fit'))} to {_g(_max(hi_k, 'm.decay.V_rate_fit'))}/s: "
+          "κ is a certified lower bound, not the closed loop's rate.")
+    doc.table(rep.rows, ["bounds.kappa", "m.decay.V_rate_fit", "m.decay.V_rate_min",
+                         "m.decay.V_ratio_to_guarantee_max", "m.decay.err_rate_fit",
+                         "bounds.feasible"])
+    doc.figure(rep, "e2_decay", {
+        "kind": "decay", "horizon_s": 3.5,
+        "title": "Exponential approach after the operator lets go (t_r = 2.5 s)",
+        "caption": "Left: V(t)/V(t_r) (solid) against the guaranteed e^{−κ(t−t_r)} (dashed, "
+                   "same colour) for each κ and seed. Right: measured rates against the "
+                   "guarantee; a point under the black line would violate it."})
+
+
+def e3(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e3a_omega")
+    rows = rep.rows
+    ok = _ok(rows)
+    doc.p("## 3. Gains shrink the sets")
+    doc.p("**Claim** (Discussion, Corollary 2): r_A = sqrt(3τ²/(2p′κω)) and r_I shrink as ω and "
+          "the couplings grow, and so should the error; the continuous-time theory sets no "
+          "limit, but the 1 kHz sampled loop does (THEORY.md, sampled loop: the check "
+          "(K0 + 3σc v̄² + D) dt/λ1 + (P + σ(K0 + σc v̄²)) dt²/(2λ1) < 2).")
+    doc.p(f"### {rep.title}")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+    first_bad = min((_n(r.get("controller.omega")) for r in rows
+                     if r.get("bounds.sampled_ok") is False), default=math.nan)
+    div = [r for r in rows if r.get("m.diverged") or r.get("status") not in ("ok", "incomplete")]
+    first_div = min((_n(r.get("controller.omega")) for r in div), default=math.nan)
+    stable_unsafe = [r for r in ok if r.get("bounds.sampled_ok") is False
+                     and not r.get("m.diverged")]
+    touching = [r for r in ok if _n(r.get("torque.tau_e_max_norm")) > 0]
+    conv = sorted([r for r in ok if not r.get("m.diverged")],
+                  key=lambda r: _n(r.get("controller.omega")))
+    if conv:
+        a, b = conv[0], conv[-1]
+        doc.p("**Measured.**",
+              f"From ω = {_g(_n(a['controller.omega']))} to {_g(_n(b['controller.omega']))}, "
+              f"r_A fell from {_g(_n(a['bounds.r_A']))} to {_g(_n(b['bounds.r_A']))} rad "
+              f"(×{_g(_n(b['bounds.r_A']) / _n(a['bounds.r_A']), 2)}) and the measured steady "
+              f"error (the slave touched the wall in {len(touching)} of {len(ok)} runs; in the "
+              f"runs that converged max ‖τ_e‖ {_g(_max(conv, 'torque.tau_e_max_norm'))} N m, "
+              f"{_sum(conv, 'violations.tau_e_over_bound_ticks')} ticks over its 2 N m bound) "
+              f"from {_g(_n(a['error.steady']))} to "
+              f"{_g(_n(b['error.steady']))} rad (×"
+              f"{_g(_n(b['error.steady']) / _n(a['error.steady']), 2)}). The sampled-loop check "
+              f"fails from ω = {_g(first_bad)} on (value "
+              f"{_g(min((_n(r.get('m.sampled_value')) for r in rows if r.get('bounds.sampled_ok') is False), default=math.nan))}"  # noqa: E501
+              f" ≥ 2); the run diverged (speed over 20× the 2 rad/s bound, or error over "
+              f"10 rad) from ω = {_g(first_div)} on"
+              + (f"; {len(stable_unsafe)} run(s) between the two still converged (the check "
+                 "takes the worst speed v̄ = 2 rad/s; in contact the arm is almost at rest)."
+                 if stable_unsafe else "."))
+    doc.table(rows, ["controller.omega", "bounds.r_A", "bounds.r_A_paper", "error.steady",
+                     "error.max", "m.sampled_value", "bounds.sampled_ok", "m.diverged",
+                     "m.max_speed_rad_s"], lambda r: f"ω = {fmt(r.get('controller.omega'))}")
+    doc.figure(rep, "e3a_omega", {
+        "kind": "line", "x": "controller.omega",
+        "y": ["bounds.r_A", "bounds.r_I", "error.steady", "error.max"],
+        "xlabel": "ω (N m s/rad; K0 = σλ2 + ω + ψλ2/2)", "ylabel": "[rad]",
+        "title": "Larger ω shrinks r_A and the contact error, until the 1 kHz loop breaks",
+        "caption": "Theory (dashed): r_A and r_I of the corrected certificate (equal here: "
+                   "master and slave start together, V0 = 0). Measured (solid): steady error "
+                   "in contact with the operator pushing at its bound, and the max error. Red "
+                   "band: the sampled-loop check fails; red ×: the run diverged (its error "
+                   "values are those of a blown-up loop)."})
+    m = Report(results / "e3b_map")
+    mr = m.rows
+    doc.p(f"### {m.title}")
+    doc.p("**Setup.**", str(m.index.get("description") or ""))
+    cert = [r for r in _ok(mr) if r.get("bounds.feasible")]
+    unc = [r for r in _ok(mr) if not r.get("bounds.feasible")]
+    doc.p("**Measured.**",
+          f"{len(cert)} of {len(mr)} cells are certified (corrected Theorem 2; the printed "
+          f"conditions accept {sum(bool(r.get('bounds.feasible_paper')) for r in mr)}). "
+          f"Certified cells: max error {_g(_min(cert, 'error.max'))}–"
+          f"{_g(_max(cert, 'error.max'))} rad, {_sum(cert, 'violations.envelope_ticks')} ticks "
+          f"over the envelope. Uncertified cells: max error {_g(_min(unc, 'error.max'))}–"
+          f"{_g(_max(unc, 'error.max'))} rad, {_sum(unc, 'violations.envelope_ticks')} ticks "
+          "over the envelope their (invalid) certificate would draw. Stiffer couplings track "
+          "better (smaller error) but leave the certified region at shorter delays, because "
+          "P̂ enters Ktil through (σ̂K̂ + 1) P̂ Q⁻¹ P̂ times the delay factor.")
+    doc.table(mr, ["dbar_m2s_s", "scale:controller.P,controller.P_hat", "bounds.feasible",
+                   "bounds.feasible_paper", "bounds.r_A", "error.max", "error.steady",
+                   "violations.envelope_ticks"])
+    doc.figure(m, "e3b_map", {
+        "kind": "map", "x": "dbar_m2s_s", "y": "scale:controller.P,controller.P_hat",
+        "value": "error.max", "xlabel": "delay bound dbar [s] (random walk up to dbar − 1 ms)",
+        "ylabel": "coupling scale s (P = 10·s, P̂ = 20·s)",
+        "title": "Stability map: max ‖q_m − q_s‖ over delay bound × coupling gains",
+        "caption": "Colour and number: the max error of the run (rad). White circle: the "
+                   "corrected Theorem 2 certifies the cell; orange square: the printed "
+                   "conditions accept it; red ×: the sampled-loop check fails."})
+
+
+def e4(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e4_compare")
+    rows = _ok(rep.rows)
+    doc.p(f"## {rep.title}")
+    doc.p("**Question:** on the same channel and the same operator input, how do the "
+          "controllers compare in position error (free motion and wall contact) and in what "
+          "the operator feels (the master's control torque, the only force the hand gets)?")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""),
+          "P+d: τ_i = −P(q_i − q_jd) − D q̇_i with P = 4.5, D = 1.5; PD+d: "
+          "τ_i = −K_v(q̇_i − q̇_jd) − (K_p + P_ε)(q_i − q_jd) − D q̇_i with K_v = 0.5, "
+          "K_p + P_ε = 4.5, D = 1.5; DIDI: the default certified gains; didi-direct: the same "
+          "with D = 2.5 (Theorem 1 needs it).")
+    parts = []
+    for scene in ("free", "wall"):
+        sr = sorted([r for r in rows if r.get("environment.scene") == scene],
+                    key=lambda r: _n(r.get("error.rms")))
+        if sr:
+            parts.append(f"{scene}: rms error " + ", ".join(
+                f"{r.get('variant')} {_g(_n(r.get('error.rms')))} rad" for r in sr)
+                + "; energy absorbed by the controllers " + ", ".join(
+                f"{r.get('variant')} {_g(_n(r.get('m.energy.controllers_absorbed_J')))} J"
+                for r in sr) + "; rms ‖τ_m‖ " + ", ".join(
+                f"{r.get('variant')} {_g(_n(r.get('m.torque.tau_m_rms')))} N m" for r in sr))
+    wall = [r for r in rows if r.get("environment.scene") == "wall"]
+    parts.append("in the wall runs the slave touched the wall with every controller: "
+                 + ", ".join(f"{r.get('variant')} max ‖τ_e‖ "
+                             f"{_g(_n(r.get('torque.tau_e_max_norm')))} N m "
+                             f"({int(_n(r.get('violations.tau_e_over_bound_ticks')))} ticks "
+                             "over the 2 N m bound: impacts on a rigid wall)" for r in wall)
+                 if all(_n(r.get("torque.tau_e_max_norm")) > 0 for r in wall) else
+                 "in the wall runs not every slave touched the wall: " + ", ".join(
+                     f"{r.get('variant')} max ‖τ_e‖ {_g(_n(r.get('torque.tau_e_max_norm')))}"
+                     " N m" for r in wall))
+    doc.p("**Measured** (ordered from the smallest rms error):", ". ".join(parts) + ".",
+          "The operator's torque is the same recorded trace in every run of a scene, so the "
+          "differences are the controllers' alone; the operator's energy differs because the "
+          "master moves differently under the same torque.")
+    doc.table(rep.rows, ["environment.scene", "controller.type", "dbar_m2s_s", "error.rms",
+                         "error.max", "error.steady", "m.energy.controllers_absorbed_J",
+                         "m.energy.operator_in_J", "m.energy.environment_in_J",
+                         "torque.tau_e_max_norm", "m.torque.tau_m_rms", "bounds.feasible"],
+              lambda r: str(r.get("variant")))
+    doc.figure(rep, "e4_compare", {
+        "kind": "compare", "by": "variant", "facet": "environment.scene", "same_input": True,
+        "facet_labels": {"free": "free motion", "wall": "wall contact"},
+        "title": "DIDI vs P+d vs PD+d (and didi-direct at one tick of delay): one delay trace, "
+                 "one recorded operator torque",
+        "caption": "Rows: free motion, wall contact. Left: ‖q_m − q_s‖ (log). Middle: ‖τ_m‖, "
+                   "the master control torque the operator's hand feels, with the operator's "
+                   "own ‖τ_h‖ (dotted, identical in every run). Right: energy absorbed by the "
+                   "two controllers over the run, and the energy the operator put in."})
+
+
+def e5(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e5_assumptions")
+    rows = rep.rows
+    ok = _ok(rows)
+    doc.p(f"## {rep.title}")
+    doc.p("**Question:** the certificate assumes A.1 (delay ≤ dbar), A.2 (bounded inputs), "
+          "unlimited torque and exact gravity compensation. What happens to the bounds it "
+          "draws when one of them breaks?")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+    nom = next((r for r in ok if r.get("variant") == "nominal"), None)
+    broke = [r for r in ok if (_n(r.get("m.claim.envelope_ticks")) or 0) > 0
+             or _n(r.get("m.claim.V_max_ratio_to_bound")) > 1]
+    items = []
+    for r in rows:
+        if r.get("status") not in ("ok", "incomplete"):
+            items.append(f"{r.get('variant')}: run {r.get('status')}")
+            continue
+        flags = []
+        for col, what in (("violations.age_over_dbar_ticks", "ticks with age > dbar"),
+                          ("violations.saturated_ticks", "saturated ticks"),
+                          ("violations.tau_h_over_bound_ticks", "ticks ‖τ_h‖ over its bound")):
+            if _n(r.get(col)) > 0:
+                flags.append(f"{int(_n(r.get(col)))} {what}")
+        items.append(f"{r.get('variant')}: max error {_g(_n(r.get('error.max')))} rad, sup "
+                     f"after release {_g(_n(r.get('error.max_after_release')))} rad, final "
+                     f"{_g(_n(r.get('error.final')))} rad, "
+                     f"{_g(_n(r.get('m.claim.err_over_envelope_max')), 2)}× the claimed "
+                     f"envelope, V {_g(_n(r.get('m.claim.V_max_ratio_to_bound')), 2)}× its "
+                     f"bound" + (f" ({', '.join(flags)})" if flags else " (no flag raised)"))
+    doc.p("**Measured:**", "; ".join(items) + ".")
+    if nom is not None:
+        doc.p(f"{len(broke)} of {len(ok)} runs left the claimed bounds. The testbed flags each "
+              "broken assumption as it happens (age over dbar, saturation, ‖τ_h‖ over its "
+              "bound: a gravity-compensation error δ counts in τ_h, as the paper's Discussion "
+              "says), so a run that leaves the claimed bounds is never silently called "
+              "certified.")
+    doc.table(rows, ["delay.m2s.max_s", "violations.age_over_dbar_ticks",
+                     "violations.saturated_ticks", "violations.tau_h_over_bound_ticks",
+                     "error.max", "error.max_after_release", "m.claim.r_I",
+                     "m.claim.err_over_envelope_max", "m.claim.envelope_ticks",
+                     "m.claim.V_max_ratio_to_bound", "m.diverged"],
+              lambda r: str(r.get("variant")))
+    for r in rep.rows:  # derived: sup error after release against the claimed r_A
+        r["x.after_over_claim_r_A"] = _n(r.get("error.max_after_release")) / _n(
+            r.get("m.claim.r_A"))
+        r["x.final_over_nominal"] = _n(r.get("error.final")) / _n(nom.get("error.final")) \
+            if nom is not None else math.nan
+    doc.figure(rep, "e5_ratios", {
+        "kind": "bars", "y": ["m.claim.err_over_envelope_max", "m.claim.V_max_ratio_to_bound",
+                              "x.after_over_claim_r_A"],
+        "labels": {"m.claim.err_over_envelope_max": "max ‖e‖ / claimed envelope",
+                   "m.claim.V_max_ratio_to_bound": "max V / claimed bound (eq. 61)",
+                   "x.after_over_claim_r_A": "sup ‖e‖ after release / claimed r_A"},
+        "one_label": "1: the claimed bound", "ylabel": "ratio to the nominal certificate [–]",
+        "title": "Which broken assumption breaks the claimed bounds (nominal design: "
+                 "dbar = 50 ms, |τ| ≤ 1 N m, no torque limit, exact gravity)",
+        "caption": "Per run, the largest ratio of the error to the envelope of the nominal "
+                   "certificate, and of V to its bound. Above the dashed line the claimed "
+                   "bound is broken."})
+    sel = [v for v in ("nominal", "delay 40x dbar", "torque limit 0.1 Nm",
+                       "vertical, g error 50%") if any(r.get("variant") == v for r in ok)]
+    doc.figure(rep, "e5_timeseries", {
+        "kind": "timeseries", "cells": sel, "bound": "claim", "log": True, "V": True,
+        "title": "Error and V against the nominal certificate, for four of the runs",
+        "caption": "Envelope, S_I and S_A of the nominal certificate (dbar = 50 ms); the runs "
+                   "break one assumption each."})
+
+
+def e6(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e6_conservatism")
+    rows = [r for r in _ok(rep.rows) if r.get("bounds.feasible")]
+    doc.p(f"## {rep.title}")
+    doc.p("**Question:** how far inside S_A does the error sit when the inputs are at their "
+          "bounds, and how do the paper's printed constants compare with the corrected ones?")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+    per = []
+    for om in sorted({_n(r.get("controller.omega")) for r in rows}):
+        orr = [r for r in rows if _n(r.get("controller.omega")) == om]
+        worst = max(orr, key=lambda r: _n(r.get("error.steady")))
+        per.append(f"ω = {_g(om)}: worst steady error {_g(_n(worst.get('error.steady')))} rad "
+                   f"({worst.get('variant')}), r_A = {_g(_n(worst.get('bounds.r_A')))} rad, "
+                   f"ratio {_g(_n(worst.get('m.ratio.steady_over_r_A')), 2)} "
+                   f"(r_A as printed {_g(_n(worst.get('bounds.r_A_paper')))} rad: ratio "
+                   f"{_g(_n(worst.get('m.ratio.steady_over_r_A_paper')), 2)})")
+    ratio = _n(rows[0].get("bounds.r_A")) / _n(rows[0].get("bounds.r_A_paper")) if rows \
+        else math.nan
+    contact = [r for r in rows if _n(r.get("torque.tau_e_max_norm")) > 0]
+    over_e = _sum(rows, "violations.tau_e_over_bound_ticks")
+    over_h = _sum(rows, "violations.tau_h_over_bound_ticks")
+    doc.p("**Measured:**", "; ".join(per) + ".",
+          f"The slave touched the wall in {len(contact)} of {len(rows)} cells; max ‖τ_h‖ "
+          f"{_g(_max(rows, 'torque.tau_h_max_norm'))} N m (bound 1, {over_h} ticks over), max "
+          f"‖τ_e‖ {_g(_max(rows, 'torque.tau_e_max_norm'))} N m (bound 2, {over_e} ticks "
+          "over).")
+    doc.p(f"**Paper vs corrected constants:** r_A / r_A(printed) = {_g(ratio, 4)} = sqrt(3/2) "
+          "in every cell (erratum 1: V ≥ p′/6 ‖q_m − q_s‖², not p′/4). Both are loose: the "
+          f"error used at most {_g(_max(rows, 'm.ratio.steady_over_r_A_paper'), 2)} of the "
+          "printed r_A, so no run can tell the printed radius from the corrected one; the "
+          "correction matters for what the theorem proves, not for these runs.")
+    doc.table(rep.rows, ["controller.omega", "torque.tau_h_max_norm", "torque.tau_e_max_norm",
+                         "error.steady", "bounds.r_A", "bounds.r_A_paper",
+                         "m.ratio.steady_over_r_A", "m.ratio.steady_over_r_A_paper"])
+    doc.figure(rep, "e6_conservatism", {
+        "kind": "bars", "y": ["m.ratio.steady_over_r_A", "m.ratio.steady_over_r_A_paper"],
+        "certified_only": True,
+        "labels": {"m.ratio.steady_over_r_A": "steady ‖e‖ / r_A (corrected)",
+                   "m.ratio.steady_over_r_A_paper": "steady ‖e‖ / r_A as printed"},
+        "one_label": "1: the error at the edge of S_A", "ylabel": "steady error / r_A [–]",
+        "title": "Conservatism: steady contact error with |τ_h| at its bound, over r_A",
+        "caption": "Each certified cell: operator direction × ω. The distance to the dashed "
+                   "line is the certificate's conservatism on this input."})
+
+
+def _dbar_line(scenario: Path, overrides: Mapping[str, Any]) -> tuple[float, float]:
+    """Largest dbar (s) the corrected certificate accepts, by bisection on [1 ms, 5 s], and the
+    smallest dbar at which the printed conditions accept (scan), for the scenario's gains."""
+    from teleop.plan import make_plan
+    from teleop.scenario import load_scenario
+
+    def cert(d: float) -> Any:
+        ov = dict(overrides)
+        ov["network.delay_max_s"] = d
+        return make_plan(load_scenario(scenario, ov)).cert
+
+    lo, hi = 0.001, 5.0
+    if not cert(lo).feasible:
+        line = 0.0
+    else:
+        for _ in range(16):
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if cert(mid).feasible else (lo, mid)
+        line = lo
+    first_paper = next((d for d in (0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0)
+                        if cert(d).feasible_paper), math.nan)
+    return line, first_paper
+
+
+def e7(doc: Doc, results: Path) -> None:
+    rep = Report(results / "e7_blind_spot")
+    rows = rep.rows
+    ok = _ok(rows)
+    doc.p(f"## {rep.title}")
+    doc.p("**Claim under test:** the paper's printed Theorem 2 (eq. 44, with the delay factor "
+          "dbar/(4e^{γ dbar})) certifies gains at long delay bounds when γ is large. THEORY.md "
+          "(erratum 5) says the right factor is (e^{γ dbar} − 1)/(4γ), which grows instead.")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+    over = {"network.model": "constant"}
+    scen = HERE / "scenarios" / "blind_spot.toml"
+    seta = {f"controller.{k}": v for k, v in {
+        "M_hat": 0.74, "P_hat": 64.364, "K_hat": 1.664, "sigma_hat": 0.014, "Q": 0.018,
+        "zeta": 0.026, "nu": 0.146, "D_hat": 1.91}.items()}
+    la, pa = _dbar_line(scen, {**over, **seta})
+    lb, pb = _dbar_line(scen, over)
+    items = []
+    for r in sorted(ok, key=lambda r: (str(r.get("variant")), _n(r.get("dbar_m2s_s")))):
+        items.append(f"{r.get('variant')} at dbar = {_g(_n(r.get('dbar_m2s_s')))} s "
+                     f"(printed {'accepts' if r.get('bounds.feasible_paper') else 'rejects'}, "
+                     f"corrected {'accepts' if r.get('bounds.feasible') else 'rejects'}): max "
+                     f"error {_g(_n(r.get('error.max')))} rad = "
+                     f"{_g(_n(r.get('m.paper.err_over_envelope_max')), 2)}× the paper's "
+                     f"envelope, V up to {_g(_n(r.get('m.paper.V_max_ratio_to_bound')), 2)}× "
+                     f"the paper's bound")
+    doc.p("**Measured:**", "; ".join(items) + ".")
+    acc = [r for r in ok if r.get("bounds.feasible_paper")]
+    broken = [r for r in acc if _n(r.get("m.paper.V_max_ratio_to_bound")) > 1]
+    doc.p("**Where the corrected certificate draws the line** (bisection on dbar with "
+          "`teleop.plan.make_plan`, same gains, constant delay): set A is "
+          + (f"certified up to dbar = {_g(la)} s" if la > 0 else "rejected at every dbar down "
+             "to 1 ms") + f" (the printed conditions first accept it at dbar = {_g(pa)} s); "
+          f"set B is certified up to dbar = {_g(lb)} s (printed: from {_g(pb)} s on, i.e. "
+          "everywhere tried).")
+    rejected = [r for r in broken if not r.get("bounds.feasible")]
+    b_long = [r for r in ok if r.get("variant") == "set B" and r.get("bounds.feasible_paper")
+              and not r.get("bounds.feasible")]
+    b_fine = [r for r in b_long if _n(r.get("m.paper.V_max_ratio_to_bound")) <= 1]
+    doc.p("**Verdict:**", f"{len(broken)} of the {len(acc)} runs whose gains the printed "
+          "conditions accept broke the printed bound on V (eq. 61)" +
+          (", and the error left the paper's envelope in "
+           f"{sum(_n(r.get('m.paper.envelope_ticks')) > 0 for r in broken)} of them" if broken
+           else "") + "; the corrected certificate rejects "
+          + ("every one of them." if len(rejected) == len(broken) else
+             f"{len(rejected)} of them.")
+          + (f" Set B shows the other side: accepted as printed and rejected by the corrected "
+             f"certificate at dbar = {', '.join(_g(_n(r.get('dbar_m2s_s'))) for r in b_fine)} "
+             "s, yet within the paper's bounds in the run: the corrected certificate is "
+             "sufficient, not necessary." if b_fine else ""))
+    doc.table(rows, ["dbar_m2s_s", "bounds.feasible_paper", "bounds.feasible", "error.max",
+                     "m.paper.err_over_envelope_max", "m.paper.envelope_ticks",
+                     "bounds.r_I_paper", "m.paper.V_max_ratio_to_bound",
+                     "violations.joint_limit_ticks"], lambda r: str(r.get("name")))
+    doc.figure(rep, "e7_set_A", {
+        "kind": "timeseries", "cells": ["set A"], "bound": "paper", "log": True, "V": True,
+        "label": "name",
+        "title": "Set A (γ = 10): error and V against the bounds the paper's printed theorem "
+                 "claims",
+        "caption": "Set A at dbar = 50 ms, 0.5 s and 2 s (delay_max_s in the legend). The "
+                   "envelope, S_I and S_A are the paper's own (printed κ, 4/p′); the printed "
+                   f"conditions accept these gains from dbar = {_g(pa)} s on (of these three "
+                   "runs, at 2 s only)."})
+    doc.figure(rep, "e7_set_B", {
+        "kind": "timeseries", "cells": ["set B"], "bound": "paper", "log": True, "V": True,
+        "label": "name",
+        "title": "Set B (γ = 10, the certificate tests' example): accepted as printed at "
+                 "every dbar",
+        "caption": "Set B against the paper's printed bounds; the corrected certificate "
+                   f"accepts it only up to dbar = {_g(lb)} s."})
+
+
+# --------------------------------------------------------------------------------------------
+
+def write_results(results: Path, docs: Path) -> Path:
+    from teleop import __version__
+
+    doc = Doc(docs)
+    doc.img.mkdir(parents=True, exist_ok=True)
+    doc.lines += ["# Results", ""]
+    doc.p("This page is generated by `python -m experiments` (the sweeps of "
+          "`experiments/e*.toml` with `teleop sweep`, then this text and the figures from their "
+          "results tables). Every number is read from `experiments/results/<name>/results.csv` "
+          "or computed by the certificate code from a shipped scenario; every run is a lockstep "
+          "run of the three-process testbed (master, slave, netem middleman over Zenoh, 1 kHz), "
+          "deterministic from its scenario and seed (each row carries its trajectory digest). "
+          "To repeat one cell: `teleop run experiments/results/<name>/cells/<key>/scenario.toml "
+          "--allow-uncertified`.")
+    doc.p("Robot: the shipped planar 2-link arm (λ1 = 0.0446, λ2 = 3.14 kg m², c = 0.904; "
+          "`teleop certify`), the same for master and slave; the vertical variant "
+          "(`experiments/assets/planar2_vertical.urdf`, same M(q)) only in experiment 5. "
+          "Errors are ‖q_m − q_s‖ in rad; 'certified' means the corrected Theorem 2 of "
+          "THEORY.md (or Theorem 1 for didi-direct) holds, 'printed' the paper's conditions as "
+          f"printed. teleop {__version__}.")
+    sections: list[tuple[str, Callable[[Doc, Path], None]]] = [
+        ("e1_confinement", e1), ("e2_decay", e2), ("e3a_omega", e3), ("e4_compare", e4),
+        ("e5_assumptions", e5), ("e6_conservatism", e6), ("e7_blind_spot", e7)]
+    codes: dict[str, set[str]] = {}
+    for name, fn in sections:
+        if not (results / name / "results.json").is_file():
+            doc.p(f"## {name}", "*(no results yet: run `python -m experiments --only "
+                  f"{name}`)*")
+            continue
+        fn(doc, results)
+    for sub in sorted(results.glob("*/results.json")):
+        for r in Report(sub.parent).rows:
+            codes.setdefault(str(r.get("code") or "not recorded"), set()).add(sub.parent.name)
+    doc.p("## Code the runs were made with")
+    doc.p("Each cell records the git commit of the `teleop` checkout that ran it (`code` column "
+          "of the results tables; `+changes`: the working tree had uncommitted changes). A "
+          "cell is keyed by its scenario only, so after a change of the code "
+          "`python -m experiments --force` recomputes everything.", "; ".join(
+              f"{c}: {', '.join(sorted(n))}" for c, n in sorted(codes.items())) + ".")
+    doc.p("## What is not covered")
+    doc.lines += [
+        "- Wall clock: every run here is lockstep (the delay is exactly what the middleman "
+        "adds, plus the one-tick hold); `--clock wall` adds scheduling jitter that these sweeps "
+        "do not measure.",
+        "- One robot (the planar 2-link arm); the shipped iiwa and panda need gains scaled to "
+        "their λ1 (THEORY.md) and were not swept.",
+        "- Single seeds for most cells: the delay models are random, so a cell is one draw; "
+        "experiment 2 uses two seeds.",
+        "- Experiment 6 tries three input directions, all loading the wall; the worst case over "
+        "all admissible inputs is not searched.", ""]
+    md = docs / "results.md"
+    md.write_text("\n".join(doc.lines).rstrip() + "\n")
+    return md
+
+
+__all__ = ["label_of", "write_results"]
