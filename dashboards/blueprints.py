@@ -23,7 +23,9 @@ _TIME = ent.SIM_TIME
 def _panels(view: rrb.ContainerLike) -> rrb.Blueprint:
     return rrb.Blueprint(
         view,
-        rrb.TimePanel(timeline=_TIME, state="expanded"),
+        # collapsed: the time bar and play controls without the streams tree (more room for
+        # the plots; a click expands it)
+        rrb.TimePanel(timeline=_TIME, state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         auto_views=False,
@@ -31,8 +33,10 @@ def _panels(view: rrb.ContainerLike) -> rrb.Blueprint:
 
 
 def _series(name: str, contents: list[str], **kw: object) -> rrb.TimeSeriesView:
+    # legend top right: the transients are on the left, runs settle by the right end
     return rrb.TimeSeriesView(name=name, origin="/", contents=contents,
-                              plot_legend=rrb.PlotLegend(visible=True), **kw)  # type: ignore[arg-type]
+                              plot_legend=rrb.PlotLegend(corner="RightTop", visible=True),
+                              **kw)  # type: ignore[arg-type]
 
 
 def _run_info() -> rrb.Container:
@@ -49,8 +53,19 @@ def _events() -> rrb.TextLogView:
     return rrb.TextLogView(origin=ent.EVENTS_ROOT, name="violations")
 
 
+#: the 3D camera: behind the two bases (master at +y on the left, slave at -y on the right, see
+#: teleop.recording.WORLD_OFFSET_M), raised so that a planar arm (z = 0) and an upright one both
+#: show; the robots reach along +x
+EYE_POSITION = (-1.4, 0.0, 5.0)
+EYE_TARGET = (0.9, 0.0, 0.0)
+
+
 def world_view() -> rrb.Spatial3DView:
-    return rrb.Spatial3DView(name="robots", origin=ent.WORLD, contents=[f"+ {ent.WORLD}/**"])
+    return rrb.Spatial3DView(
+        name="robots (master left, slave right)", origin=ent.WORLD,
+        contents=[f"+ {ent.WORLD}/**"],
+        eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=EYE_TARGET,
+                                       eye_up=(0.0, 0.0, 1.0)))
 
 
 def tracking() -> rrb.Blueprint:

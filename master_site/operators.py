@@ -11,7 +11,8 @@ effector as ``J^T F``; ``"joint"`` applies joint torques directly.
   ``t, x, y, z`` in Cartesian space; linear interpolation, held after the end).
 - ``force``: open-loop profiles ``step``, ``ramp``, ``sine``, ``chirp``, ``pulses`` along
   ``direction``, of size ``magnitude_nm`` (default ``tau_max_nm``).
-- ``replay``: a recorded operator torque trace (CSV ``t, tau_1..tau_n``), zero-order hold.
+- ``replay``: a recorded operator torque trace (CSV ``t, tau_1..tau_n``, or a run's ``.rrd``:
+  the master's recorded ``tau_ext``), zero-order hold.
 - ``gui``: PyBullet debug sliders set a joint reference (needs ``--gui`` and a display).
 - ``none``: no operator.
 """
@@ -179,8 +180,20 @@ class Replay(Operator):
     def __init__(self, cfg: OperatorConfig, robot: Robot, q0: Vec) -> None:
         super().__init__(cfg, robot, q0)
         if cfg.trace is None:
-            raise ConfigError("operator.trace: model = 'replay' needs a CSV trace path")
-        self.t, self.vals = read_csv_table(cfg.trace, "operator.trace", self.n)
+            raise ConfigError("operator.trace: model = 'replay' needs a CSV trace path "
+                              "(or a run's .rrd)")
+        if str(cfg.trace).endswith(".rrd"):  # the master's tau_ext of a recorded run
+            from teleop.recording import operator_trace_of
+
+            try:
+                self.t, self.vals = operator_trace_of(cfg.trace)
+            except ConfigError as e:
+                raise ConfigError(f"operator.trace: {e}") from None
+            if self.vals.shape[1] != self.n:
+                raise ConfigError(f"operator.trace: {cfg.trace}: the recorded operator torque "
+                                  f"has {self.vals.shape[1]} joints, this robot {self.n}")
+        else:
+            self.t, self.vals = read_csv_table(cfg.trace, "operator.trace", self.n)
 
     def raw(self, t: float, q: Vec, qd: Vec) -> Vec:
         i = int(np.searchsorted(self.t, t + 1e-12, side="right")) - 1

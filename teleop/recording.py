@@ -22,6 +22,7 @@ import math
 import os
 import queue
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -41,6 +42,7 @@ import rerun as rr
 
 from teleop import __version__
 from teleop import entities as ent
+from teleop.errors import ConfigError
 from teleop.telemetry import SCALAR_FIELDS, VEC_FIELDS, Arr, JointView, SiteTrace
 
 #: 3D joint poses per second of simulated time (the plots get every tick)
@@ -51,6 +53,7 @@ WORLD_OFFSET_M: dict[str, tuple[float, float, float]] = {
 #: drawn size of the slave's wall / soft object (the physics box in slave_site is larger)
 WALL_DRAW_HALF_THICKNESS_M = 0.05
 WALL_DRAW_HALF_SIZE_M = (1.5, 0.5)  # in the wall plane: along y, along z
+ROBOT_LABEL_HEIGHT_M = 0.3  # the "master" / "slave" label above each base
 #: ticks gathered before one send_columns per entity: each call costs ~0.2-0.4 ms and each chunk
 #: carries its schema (~1.5 KB), so 100-tick batches would cost ~10x more per tick
 COALESCE_TICKS = 1000
@@ -72,11 +75,24 @@ _BOUND = (200, 60, 60)
 _PAPER = (150, 150, 150)
 _BAND_I = (60, 160, 60)
 _BAND_A = (40, 110, 200)
+#: primitive shapes of a URDF's visuals (component prefix -> archetype)
+_SHAPES: dict[str, Any] = {"Boxes3D": rr.Boxes3D, "Cylinders3D": rr.Cylinders3D,
+                           "Ellipsoids3D": rr.Ellipsoids3D, "Capsules3D": rr.Capsules3D}
 
 
 def has_display() -> bool:
     """A native viewer can open here (X11 or Wayland)."""
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def dashboard_blueprint(name: str = ent.DEFAULT_DASHBOARD) -> Any:
+    """A dashboard's ``rrb.Blueprint`` from the dashboards package, for a live recording's
+    default blueprint; None where that package is not installed (a site-only install)."""
+    try:
+        import dashboards
+    except ImportError:
+        return None
+    return dashboards.blueprint(name)
 
 
 def rerun_cli_path() -> Path:
@@ -169,6 +185,34 @@ class ViewerServer:
 
     def wait(self) -> int:
         return self.proc.wait()
+
+    def hold(self, *, out: Any = None, timeout_s: float | None = None) -> int:
+        """Keep serving until Ctrl-C or SIGTERM (or ``timeout_s``, or the server's own exit),
+        then stop the server: what ``teleop run --serve`` does once the run is over, so that
+        the page keeps its data and no server outlives the command. Returns 0, or the
+        server's exit code if it ended by itself."""
+        print(f"rerun: the web viewer stays at {self.web_url} (Ctrl-C to stop)",
+              file=out if out is not None else sys.stderr, flush=True)
+        stop = threading.Event()
+        old: dict[signal.Signals, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda *_: stop.set())
+        rc = 0
+        try:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while not stop.is_set():
+                if self.proc.poll() is not None:
+                    rc = int(self.proc.returncode)
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                stop.wait(0.2)
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            self.stop()
+        return rc
 
     def stop(self, timeout_s: float = 3.0) -> None:
         if self.proc.poll() is None:
@@ -480,6 +524,7 @@ class Recorder:
             # to /world/<site>/robot ourselves (frames, not entity paths, place it). Collision
             # shapes are left out: the visuals show the robot, the physics is not in the viewer.
             chunks = []
+            solid: list[tuple[str, Any]] = []
             for ch in tree.stream():
                 p = ch.entity_path
                 if p.startswith(root + "/"):
@@ -488,12 +533,25 @@ class Recorder:
                 rest = p.split("/", 2)[2] if p.count("/") >= 2 else ""
                 if rest.startswith("collision_geometries"):
                     continue
-                chunks.append(ch.with_entity_path(robot + ("/" + rest if rest else "")))
+                new_path = robot + ("/" + rest if rest else "")
+                chunks.append(ch.with_entity_path(new_path))
+                names = ch.to_record_batch().schema.names
+                solid += [(new_path, arch) for prefix, arch in _SHAPES.items()
+                          if any(n.startswith(prefix + ":") for n in names)]
             self.rec.send_chunks(chunks)
+            # the URDF's boxes, cylinders and spheres come as primitives, which Rerun draws as
+            # wireframes by default: fill them (meshes are solid anyway)
+            for path, arch in solid:
+                self.rec.log(path, arch.from_fields(fill_mode="solid"), static=True)
             base = f"{ent.world_frame_prefix(site)}{tree.root_link().name}"
             self.rec.log(f"{root}/base_pose", rr.Transform3D(
                 translation=WORLD_OFFSET_M.get(site, (0.0, 0.0, 0.0)),
                 parent_frame=ent.WORLD_FRAME, child_frame=base), static=True)
+            # which robot is which (both come from one URDF, so they look the same)
+            self.rec.log(f"{root}/label", rr.Points3D(
+                [[0.0, 0.0, ROBOT_LABEL_HEIGHT_M]], radii=[0.03],
+                colors=[_COLORS.get(site, _COLORS["master"])[0]], labels=[site],
+                show_labels=True), rr.CoordinateFrame(base), static=True)
             movable = [j for j in tree.joints()
                        if j.joint_type in ("revolute", "continuous")]
             for j in tree.joints():  # PyBullet locks prismatic joints (fingers): draw them so
@@ -1268,6 +1326,139 @@ def summarize_recording(data: RecordingData) -> dict[str, Any]:
     return out
 
 
+# ------------------------------------------------------------------------------------------------
+# what a new run takes from an old recording (`teleop run --from`, the operator `replay` model)
+
+
+@dataclass(frozen=True)
+class StoredScenario:
+    """The scenario a recording was made with: the TOML text as loaded, the overrides of its
+    command line (``run.duration_s`` ...), and its name and path at the time."""
+
+    text: str
+    name: str
+    overrides: dict[str, Any]
+    path: str | None
+
+    def write(self, folder: str | Path) -> Path:
+        """The text as ``<folder>/<name>.toml`` (the name is the scenario's: summaries and
+        recordings of the new run say ``demo``, not ``tmpXYZ``)."""
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in self.name) or "scenario"
+        p = Path(folder) / f"{safe}.toml"
+        p.write_text(self.text)
+        return p
+
+
+def _recording_store(reader: Any, path: Path, recording_id: str | None) -> Any:
+    recs = reader.recordings()
+    if not recs:
+        raise ConfigError(f"{path}: no recording in the file")
+    if recording_id is None:
+        return recs[0]
+    for r in recs:
+        if r.recording_id == recording_id:
+            return r
+    raise ConfigError(f"{path}: no recording {recording_id!r} "
+                      f"(has {', '.join(r.recording_id for r in recs)})")
+
+
+def _open_rrd(path: str | Path) -> tuple[Any, Path]:
+    from rerun.chunk import RrdReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such recording")
+    try:
+        return RrdReader(p), p
+    except Exception as e:  # not an .rrd
+        raise ConfigError(f"{p}: not a Rerun recording ({e})") from None
+
+
+def _meta_texts(path: str | Path, recording_id: str | None = None) -> tuple[dict[str, str], Path]:
+    """The static ``/meta`` text documents of a recording (cheap: only those chunks)."""
+    reader, p = _open_rrd(path)
+    store = _recording_store(reader, p, recording_id)
+    texts: dict[str, str] = {}
+    for ch in reader.stream(store=store).filter(content=f"{ent.META}/**", is_static=True):
+        t = _text_of(ch.to_record_batch())
+        if t is not None:
+            texts[ch.entity_path] = t
+    return texts, p
+
+
+def stored_scenario(path: str | Path, *, recording_id: str | None = None) -> StoredScenario:
+    """The scenario stored in a recording (``/meta/scenario``, ``/meta/run``)."""
+    texts, p = _meta_texts(path, recording_id)
+    text = texts.get(ent.META_SCENARIO)
+    if text is None:
+        raise ConfigError(f"{p}: no scenario stored in the recording ({ent.META_SCENARIO}); "
+                          f"was it made by `teleop run --save`?")
+    try:
+        run = json.loads(texts.get(ent.META_RUN, "{}"))
+    except ValueError:
+        run = {}
+    sp = run.get("scenario_path")
+    name = run.get("scenario_name") or (Path(sp).stem if sp else "scenario")
+    return StoredScenario(text=text, name=str(name), overrides=dict(run.get("overrides") or {}),
+                          path=str(sp) if sp else None)
+
+
+def scenario_text_of(path: str | Path, *, recording_id: str | None = None) -> str:
+    """The scenario TOML a recording was made with, exactly as it was loaded."""
+    return stored_scenario(path, recording_id=recording_id).text
+
+
+def operator_trace_of(path: str | Path, *, site: str = "master",
+                      recording_id: str | None = None) -> tuple[Arr, Arr]:
+    """The operator's torque of a recorded run: ``(t, tau)`` with ``t = tick * dt`` in seconds
+    (shape ``(N,)``) and ``tau`` the master's ``tau_ext`` per tick (``(N, n)``, float64,
+    exactly as logged: after the operator model's norm clip and release). For the ``replay``
+    operator model, which holds each sample from its time on: replayed at the same control rate
+    it gives the recorded input tick for tick. ``site="slave"`` gives the environment's torque.
+    With ``robot.gravity_error`` set, ``tau_ext`` also holds that error's torque (what the bound
+    checks see), so the trace is the operator's torque only where it is 0 (the default).
+    """
+    reader, p = _open_rrd(path)
+    store = _recording_store(reader, p, recording_id)
+    want = ent.site_vector(site, "tau_ext")
+    dt_ns, dt_s = 0, 0.0
+    ticks: list[npt.NDArray[np.int64]] = []
+    vals: list[Arr] = []
+    for ch in reader.stream(store=store).filter(content=[want, ent.META_RUN]):
+        rb = ch.to_record_batch()
+        if ch.entity_path == ent.META_RUN:
+            t = _text_of(rb)
+            if t is not None:
+                run = json.loads(t)
+                dt_s = float(run.get("dt_s") or 0.0)
+                dt_ns = int(run.get("dt_ns") or _ns(dt_s))
+            continue
+        if ch.is_static or ent.SIM_TIME not in rb.schema.names or \
+                "Scalars:scalars" not in rb.schema.names:
+            continue
+        ns = np.asarray(rb.column(ent.SIM_TIME).to_numpy(zero_copy_only=False)
+                        .astype("timedelta64[ns]").astype(np.int64), np.int64)
+        flat, lens = _list_values(rb.column("Scalars:scalars"))
+        if len(lens) == 0 or not np.all(lens == lens[0]):
+            continue
+        ticks.append(ns)
+        vals.append(flat.reshape(len(lens), int(lens[0])))
+    if not ticks:
+        raise ConfigError(f"{p}: no {want} in the recording (the {site}'s external torque)")
+    ns_all = np.concatenate(ticks)
+    v_all = np.concatenate(vals) if len({v.shape[1] for v in vals}) == 1 else None
+    if v_all is None:
+        raise ConfigError(f"{p}: {want} changes width within the recording")
+    ns_u, first = np.unique(ns_all, return_index=True)
+    if dt_ns <= 0:
+        pos = ns_u[ns_u > 0]
+        dt_ns = int(np.gcd.reduce(pos)) if len(pos) else 1
+    tick = ns_u // dt_ns
+    # t = tick * dt with the run's own float dt: the very times the site asks the operator at
+    times = tick.astype(np.float64) * (dt_s if dt_s > 0 else dt_ns * 1e-9)
+    return times, np.ascontiguousarray(v_all[first], np.float64)
+
+
 def _timing_of(view: JointView) -> dict[str, Any]:
     t: dict[str, Any] = {}
     for tr in (view.master, view.slave):
@@ -1284,6 +1475,7 @@ def _timing_of(view: JointView) -> dict[str, Any]:
     return t
 
 
-__all__ = ["AsyncRecorder", "LiveJoiner", "Recorder", "RecordingData", "ViewerServer",
-           "has_display", "merge_recordings", "read_recording", "rerun_cli_path",
-           "summarize_recording"]
+__all__ = ["AsyncRecorder", "LiveJoiner", "Recorder", "RecordingData", "StoredScenario",
+           "ViewerServer", "dashboard_blueprint", "has_display", "merge_recordings",
+           "operator_trace_of", "read_recording", "rerun_cli_path", "scenario_text_of",
+           "stored_scenario", "summarize_recording"]

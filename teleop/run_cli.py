@@ -35,8 +35,14 @@ SWITCH_INTERVAL_S = 1e-4
 # shared flags (one place for every process)
 # --------------------------------------------------------------------------------------------
 
-def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="scenario TOML file")
+def add_scenario_args(p: argparse.ArgumentParser, *, from_recording: bool = False) -> None:
+    if from_recording:  # teleop run: the scenario may come from a recording instead
+        p.add_argument("scenario", nargs="?", help="scenario TOML file (or --from RUN.rrd)")
+        p.add_argument("--from", dest="from_rrd", metavar="RUN.rrd",
+                       help="re-run the scenario stored in a recording (with its overrides, "
+                            "unless given here)")
+    else:
+        p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--duration", type=float, metavar="S", help="override run.duration_s")
     p.add_argument("--clock", choices=("wall", "lockstep"), help="override run.clock")
     p.add_argument("--seed", type=int, metavar="N", help="override run.seed")
@@ -96,6 +102,26 @@ def scenario_args_of(a: argparse.Namespace) -> list[str]:
     return out
 
 
+def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:
+    """``--from RUN.rrd``: the stored scenario text as ``<work>/<name>.toml`` (what the
+    children load), its stored overrides where the command line gives none."""
+    src = getattr(a, "from_rrd", None)
+    if src is None:
+        if a.scenario is None:
+            raise ConfigError("teleop run: give a scenario file or --from RUN.rrd")
+        return
+    if a.scenario is not None:
+        raise ConfigError("teleop run: give a scenario file or --from RUN.rrd, not both")
+    from teleop.recording import stored_scenario
+
+    st = stored_scenario(src)
+    a.scenario = str(st.write(work))
+    for key, attr in (("run.duration_s", "duration"), ("run.clock", "clock"),
+                      ("run.seed", "seed")):
+        if getattr(a, attr) is None and key in st.overrides:
+            setattr(a, attr, st.overrides[key])
+
+
 def load_plan(a: argparse.Namespace) -> Any:
     from teleop.plan import make_plan
     from teleop.scenario import load_scenario
@@ -120,11 +146,11 @@ def make_recorder(a: argparse.Namespace, plan: Any, run_id: str, role: str) -> A
     """A Recorder for the sinks asked for, or None (no recording: nothing is imported)."""
     if not (a.save or a.viewer or a.spawn or a.serve):
         return None
-    from teleop.recording import Recorder
+    from teleop.recording import Recorder, dashboard_blueprint
 
     rec = Recorder(run_id=run_id, recording_id=a.recording_id or run_id, role=role,
                    save=a.save, viewer=a.viewer, spawn=a.spawn,
-                   serve=a.serve if a.serve else False)
+                   serve=a.serve if a.serve else False, blueprint=dashboard_blueprint())
     rec.log_metadata(plan, overrides=overrides_of(a))
     rec.log_world(plan)
     return rec
@@ -135,7 +161,14 @@ def finish_recording(rec: Any, summary: dict[str, Any] | None, *, serve: bool) -
         return
     if summary is not None:
         rec.log_summary(summary)
-    rec.close(keep_serving=serve)
+    rec.close(keep_serving=serve and summary is not None)  # a failed run: stop it now
+
+
+def hold_viewer(rec: Any) -> None:
+    """--serve: the page keeps its data until Ctrl-C / SIGTERM; then the server stops."""
+    if rec is not None and rec.server is not None and rec.server.proc.poll() is None:
+        print("teleop: still serving the recording (Ctrl-C to stop)", file=sys.stderr)
+        rec.server.hold()
 
 
 def check_certified(plan: Any, *, allow: bool) -> None:
@@ -266,11 +299,16 @@ def cmd_run(a: argparse.Namespace) -> int:
     if a.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise ConfigError("--gui needs a display (DISPLAY or WAYLAND_DISPLAY is not set); "
                           "on a headless host use --serve to watch in a browser")
-    plan = load_plan(a)
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
+    work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
+    try:
+        use_recorded_scenario(a, work)
+        plan = load_plan(a)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
     token = secrets.token_hex(16)
     listen = a.listen[0] if a.listen else f"tcp/127.0.0.1:{free_port()}"
-    work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
     tok_file = work / "token"
     tok_file.write_text(token)
     os.chmod(tok_file, 0o600)
@@ -319,6 +357,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         from teleop.report import print_summary
 
         print_summary(summary)
+    hold_viewer(rec)
     if not summary.get("sites_complete", True):
         return EXIT_PEER
     if not summary.get("complete", True):
@@ -425,6 +464,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
         from teleop.report import print_summary
 
         print_summary(summary)
+    hold_viewer(rec)
     return EXIT_OK if summary.get("sites_complete") else EXIT_PEER
 
 
@@ -437,7 +477,7 @@ def cmd_forward(module: str) -> Callable[[argparse.Namespace], int]:
 
 def register(sub: Any) -> None:
     r = sub.add_parser("run", help="run the three-process testbed on this host")
-    add_scenario_args(r)
+    add_scenario_args(r, from_recording=True)
     r.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="where the middleman listens (default a free loopback port)")
     r.add_argument("--summary-json", metavar="PATH", help="write the summary as JSON")

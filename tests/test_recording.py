@@ -4,7 +4,10 @@ One short single-process run (demo scenario, 1 s) is logged the way the sites an
 will log it (100-tick batches per site, the joined view in ranges, the middleman's records),
 then read back with ``rerun.chunk.RrdReader``. Also: a headless ``spawn`` returns at once, the
 dashboards regenerate and load, the writer thread drops instead of blocking, per-process files
-merge into one recording, and the CLI summarizes a recording.
+merge into one recording, and the CLI summarizes a recording. What a new run takes from a
+recording: its scenario (``teleop run --from``) and its operator torque (the ``replay`` model,
+which reproduces the recorded run bit for bit against the same controller). The real processes
+(``teleop run --save/--serve/--spawn``, a browser) are in ``test_viewer.py``.
 """
 
 from __future__ import annotations
@@ -373,3 +376,138 @@ def test_viewer_server_stops(tmp_path: Path) -> None:
     assert srv.grpc_url.startswith("rerun+http://127.0.0.1:")
     srv.stop()
     assert srv.proc.poll() is not None
+
+
+# ------------------------------------------------------------------------------------------------
+# what a new run takes from a recording: the scenario (`teleop run --from`), the operator's
+# torque (the `replay` operator model)
+
+
+@pytest.fixture(scope="module")
+def operated(tmp_path_factory: pytest.TempPathFactory, plan: Plan) -> tuple[Path, JointView]:
+    """The demo with its operator (a joint-space impedance hand) in the loop, recorded."""
+    from master_site.operators import make_operator
+    from teleop.robot import Robot
+
+    hand = Robot(plan.scenario.s.robot.urdf, time_step_s=plan.dt_s)
+    try:
+        view = run_single(plan, agents={"master": make_operator(plan, hand)}).view
+    finally:
+        hand.close()
+    path = tmp_path_factory.mktemp("op") / "operated.rrd"
+    with Recorder(save=path, run_id="operated", out=io.StringIO()) as rec:
+        _log_run(rec, plan, view)
+    return path, view
+
+
+def test_stored_scenario(operated: tuple[Path, JointView], tmp_path: Path) -> None:
+    from teleop.recording import scenario_text_of, stored_scenario
+
+    path, _ = operated
+    st = stored_scenario(path)
+    assert st.text == DEMO.read_text() == scenario_text_of(path)
+    assert st.name == "demo" and st.overrides == OVERRIDES and st.path == str(DEMO)
+    f = st.write(tmp_path)
+    assert f == tmp_path / "demo.toml" and f.read_text() == st.text
+    from teleop.scenario import load_scenario
+
+    assert load_scenario(f, st.overrides).s == parse_scenario(
+        DEMO.read_text(), overrides=OVERRIDES).s
+
+
+def test_operator_trace_is_the_recorded_tau_h(operated: tuple[Path, JointView],
+                                              plan: Plan) -> None:
+    from teleop.recording import operator_trace_of
+
+    path, view = operated
+    t, tau = operator_trace_of(path)
+    assert np.array_equal(tau, view.master["tau_ext"])  # bit for bit
+    assert np.array_equal(t, view.master.tick * plan.dt_s)
+    assert float(np.abs(tau).max()) > 0.05  # the hand did pull
+    _, tau_e = operator_trace_of(path, site="slave")
+    assert np.array_equal(tau_e, view.slave["tau_ext"])
+
+
+def _replay_plan(trace: Path, **more: Any) -> Plan:
+    o = {**OVERRIDES, "operator.model": "replay", "operator.trace": str(trace), **more}
+    return make_plan(parse_scenario(DEMO.read_text(), overrides=o, path=DEMO))
+
+
+def _replay(pl: Plan) -> JointView:
+    from master_site.operators import make_operator
+    from teleop.robot import Robot
+
+    hand = Robot(pl.scenario.s.robot.urdf, time_step_s=pl.dt_s)
+    try:
+        return run_single(pl, agents={"master": make_operator(pl, hand)}).view
+    finally:
+        hand.close()
+
+
+def test_replay_operator_from_a_recording(operated: tuple[Path, JointView]) -> None:
+    """Replayed against the same controller, the recorded input reproduces the run exactly;
+    against another controller the input is the same and the motion is not."""
+    path, view = operated
+    same = _replay(_replay_plan(path))
+    assert np.array_equal(same.master["tau_ext"], view.master["tau_ext"])
+    for f in ("q", "qd", "qh"):
+        assert np.array_equal(same.master[f], view.master[f]), f
+        assert np.array_equal(same.slave[f], view.slave[f]), f
+    other = _replay(_replay_plan(path, **{"controller.type": "didi-direct"}))
+    assert np.array_equal(other.master["tau_ext"], view.master["tau_ext"])
+    assert not np.array_equal(other.slave["q"], view.slave["q"])
+
+
+def test_replay_from_a_recording_errors(operated: tuple[Path, JointView], tmp_path: Path,
+                                        plan: Plan) -> None:
+    from teleop.errors import ConfigError
+    from teleop.recording import operator_trace_of, stored_scenario
+
+    with pytest.raises(ConfigError, match="no such recording"):
+        operator_trace_of(tmp_path / "missing.rrd")
+    bad = tmp_path / "bad.rrd"
+    bad.write_text("not a recording")
+    with pytest.raises(ConfigError, match="not a Rerun recording"):
+        stored_scenario(bad)
+    bare = tmp_path / "bare.rrd"  # a recording without the operator's torque or a scenario
+    with Recorder(save=bare, run_id="bare", out=io.StringIO()) as rec:
+        rec.log_event("missing", 0, "x", dt_s=1e-3)
+    with pytest.raises(ConfigError, match="tau_ext"):
+        operator_trace_of(bare)
+    with pytest.raises(ConfigError, match="no scenario stored"):
+        stored_scenario(bare)
+    with pytest.raises(ConfigError, match="operator.trace: .*no such recording"):
+        _replay(_replay_plan(tmp_path / "missing.rrd"))
+
+
+def test_viewer_server_hold_stops_on_sigint_or_timeout() -> None:
+    """``hold``: what ``teleop run --serve`` does after the run: serve until Ctrl-C / SIGTERM,
+    then stop the server (none left behind), with the handlers restored."""
+    import os
+    import signal
+
+    srv = ViewerServer()
+    out = io.StringIO()
+    before = signal.getsignal(signal.SIGINT)
+    timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    t0 = time.monotonic()
+    try:
+        assert srv.hold(out=out, timeout_s=20.0) == 0
+    finally:
+        timer.cancel()
+        srv.stop()
+    assert time.monotonic() - t0 < 10.0
+    assert srv.proc.poll() is not None and signal.getsignal(signal.SIGINT) is before
+    assert srv.web_url in out.getvalue() and "Ctrl-C" in out.getvalue()
+    srv = ViewerServer()
+    assert srv.hold(out=io.StringIO(), timeout_s=0.3) == 0 and srv.proc.poll() is not None
+
+
+def test_dashboard_blueprint() -> None:
+    import rerun.blueprint as rrb
+
+    from teleop.recording import dashboard_blueprint
+
+    assert isinstance(dashboard_blueprint(), rrb.Blueprint)
+    assert isinstance(dashboard_blueprint("stability"), rrb.Blueprint)
