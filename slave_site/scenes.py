@@ -15,11 +15,10 @@ a real wall pushes back as hard as it is pushed.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pybullet as p
 
+from teleop.geometry import quat_x_to
 from teleop.plan import Plan
 from teleop.robot import Robot
 from teleop.scenario import EnvironmentConfig
@@ -27,22 +26,6 @@ from teleop.theory.gains import Vec
 
 WALL_HALF_THICKNESS_M = 0.05
 WALL_HALF_SIZE_M = 2.0
-
-
-def _quat_x_to(n: Vec) -> list[float]:
-    """Quaternion (x, y, z, w) rotating the x axis onto the unit vector n."""
-    x = np.array([1.0, 0.0, 0.0])
-    axis = np.cross(x, n)
-    s = float(np.linalg.norm(axis))
-    c = float(np.dot(x, n))
-    if s < 1e-12:
-        if c > 0:
-            return [0.0, 0.0, 0.0, 1.0]
-        return [0.0, 0.0, 1.0, 0.0]  # half turn about z
-    axis = axis / s
-    ang = math.atan2(s, c)
-    h = math.sin(ang / 2)
-    return [float(axis[0] * h), float(axis[1] * h), float(axis[2] * h), math.cos(ang / 2)]
 
 
 class Scene:
@@ -68,7 +51,7 @@ class Scene:
             if collide else -1
         return int(p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=col,
                                      baseVisualShapeIndex=vis, basePosition=centre.tolist(),
-                                     baseOrientation=_quat_x_to(self.normal),
+                                     baseOrientation=quat_x_to(self.normal),
                                      physicsClientId=cid))
 
 

@@ -43,6 +43,7 @@ import rerun as rr
 from teleop import __version__
 from teleop import entities as ent
 from teleop.errors import ConfigError
+from teleop.geometry import quat_x_to
 from teleop.telemetry import SCALAR_FIELDS, VEC_FIELDS, Arr, JointView, SiteTrace
 
 #: 3D joint poses per second of simulated time (the plots get every tick)
@@ -581,7 +582,7 @@ class Recorder:
         self.rec.log(ent.WORLD_WALL, rr.Boxes3D(
             centers=[center.tolist()],
             half_sizes=[[WALL_DRAW_HALF_THICKNESS_M, *WALL_DRAW_HALF_SIZE_M]],
-            quaternions=[_quat_x_to(n)], colors=[color], fill_mode="solid",
+            quaternions=[quat_x_to(n)], colors=[color], fill_mode="solid",
             labels=[env.scene]), rr.CoordinateFrame(base_frame), static=True)
 
     # -- one site's telemetry ---------------------------------------------------------------
@@ -900,20 +901,6 @@ def _json_default(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return str(x)
-
-
-def _quat_x_to(n: Arr) -> list[float]:
-    """Quaternion (x, y, z, w) rotating the x axis onto the unit vector n."""
-    x = np.array([1.0, 0.0, 0.0])
-    axis = np.cross(x, n)
-    s = float(np.linalg.norm(axis))
-    c = float(np.dot(x, n))
-    if s < 1e-12:
-        return [0.0, 0.0, 0.0, 1.0] if c > 0 else [0.0, 0.0, 1.0, 0.0]
-    axis = axis / s
-    h = math.sin(math.atan2(s, c) / 2)
-    return [float(axis[0] * h), float(axis[1] * h), float(axis[2] * h),
-            math.cos(math.atan2(s, c) / 2)]
 
 
 class LiveJoiner:

@@ -1,0 +1,24 @@
+"""Small geometry shared by the scene (PyBullet) and the recording (Rerun)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+
+def quat_x_to(n: npt.ArrayLike) -> list[float]:
+    """Quaternion (x, y, z, w) rotating the x axis onto the unit vector n (a wall's box has
+    its local x axis along the face's outward normal)."""
+    v = np.asarray(n, dtype=float)
+    x = np.array([1.0, 0.0, 0.0])
+    axis = np.cross(x, v)
+    s = float(np.linalg.norm(axis))
+    c = float(np.dot(x, v))
+    if s < 1e-12:
+        return [0.0, 0.0, 0.0, 1.0] if c > 0 else [0.0, 0.0, 1.0, 0.0]  # none, or a half turn
+    axis = axis / s
+    h = math.atan2(s, c) / 2
+    return [float(axis[0] * math.sin(h)), float(axis[1] * math.sin(h)),
+            float(axis[2] * math.sin(h)), math.cos(h)]
