@@ -329,9 +329,9 @@ def test_run_over_zenoh_tls(tmp_path):
     ssl("x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
         "-CAcreateserial", "-out", "cert.pem", "-days", "2", "-extfile", "ext.cnf")
     conf = tmp_path / "zenoh.json5"
-    tls = ("transport: { link: { tls: { root_ca_certificate: '%s', listen_private_key: '%s', "
-           "listen_certificate: '%s' } } }"
-           % (tmp_path / "ca.pem", tmp_path / "key.pem", tmp_path / "cert.pem"))
+    tls = (f"transport: {{ link: {{ tls: {{ root_ca_certificate: '{tmp_path / 'ca.pem'}', "
+           f"listen_private_key: '{tmp_path / 'key.pem'}', "
+           f"listen_certificate: '{tmp_path / 'cert.pem'}' }} }} }}")
     # access control: deny everything but this run's keys (README recipe, subjects by interface)
     acl = """access_control: { enabled: true, default_permission: "deny",
       rules: [{ id: "run", permission: "allow", flows: ["ingress", "egress"],
@@ -341,7 +341,7 @@ def test_run_over_zenoh_tls(tmp_path):
                 key_exprs: ["teleop/tls-run/**"] }],
       subjects: [{ id: "local", interfaces: ["lo"] }],
       policies: [{ rules: ["run"], subjects: ["local"] }] }"""
-    conf.write_text("{ %s, %s }" % (tls, acl))
+    conf.write_text(f"{{ {tls}, {acl} }}")
     ep = f"tls/127.0.0.1:{link.free_port()}"
     s = run_summary(tmp_path, DEMO, "--duration", "1", "--listen", ep, "--zenoh-config",
                     str(conf), "--run-id", "tls-run", name="tls")
