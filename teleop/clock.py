@@ -4,6 +4,13 @@ Tick k is due at ``t0 + k dt`` on the monotonic clock. The pacer sleeps until sh
 deadline (with the timer slack lowered, FACTS.md), then spins the last stretch, so the loop never
 drifts: a late tick does not shift the ones after it. A tick whose work ends after the next
 deadline is an overrun; overruns are counted, never hidden.
+
+The spin is as short as the machine allows (``AdaptiveSpin``): just over the recent worst
+oversleep of a timed sleep, between ``SPIN_MIN_S`` and the pacer's ``spin_s``. A fixed 200 us
+spin per 1 ms tick is 20 % of a core per loop, which a 2-core host running three processes does
+not have to spare; a shorter spin also holds the GIL for less time before a tick, when a receive
+callback may be queueing the sample this tick should use. (The spin does not yield the GIL with
+``time.sleep(0)``: that call takes tens of microseconds under load.)
 """
 
 from __future__ import annotations
@@ -11,7 +18,10 @@ from __future__ import annotations
 import ctypes
 import time
 
-SPIN_S = 0.0002  # spin the last 200 us before a deadline
+SPIN_S = 0.0002  # spin at most the last 200 us before a deadline
+SPIN_MIN_S = 30e-6  # ... and at least this long
+SPIN_MARGIN_S = 20e-6  # above the recent worst oversleep
+SPIN_DECAY = 0.995  # per sleep: the remembered worst oversleep halves in ~140 ticks
 PR_SET_TIMERSLACK = 29
 
 
@@ -24,16 +34,41 @@ def lower_timer_slack(ns: int = 1) -> bool:
         return False
 
 
+class AdaptiveSpin:
+    """How long to spin before a deadline: the recent worst oversleep of a timed sleep (a
+    maximum that decays by `decay` per observation) plus `margin_s`, within [min_s, max_s]."""
+
+    def __init__(self, max_s: float = SPIN_S, *, min_s: float = SPIN_MIN_S,
+                 margin_s: float = SPIN_MARGIN_S, decay: float = SPIN_DECAY) -> None:
+        self.max_ns = round(max_s * 1e9)
+        self.min_ns = min(round(min_s * 1e9), self.max_ns)
+        self.margin_ns = round(margin_s * 1e9)
+        self.decay = decay
+        self._worst = float(self.max_ns)  # start cautious: the full spin until measured
+        self.ns = self.max_ns
+
+    def observe(self, oversleep_ns: int) -> None:
+        """A timed sleep that should have ended `oversleep_ns` earlier than it did."""
+        self._worst = max(float(oversleep_ns), self._worst * self.decay)
+        self.ns = min(self.max_ns, max(self.min_ns, int(self._worst) + self.margin_ns))
+
+
 class Pacer:
-    def __init__(self, t0_ns: int, dt_s: float, *, spin_s: float = SPIN_S) -> None:
+    def __init__(self, t0_ns: int, dt_s: float, *, spin_s: float = SPIN_S,
+                 adaptive: bool = True) -> None:
         if dt_s <= 0:
             raise ValueError("dt_s must be positive")
         self.t0_ns = t0_ns
         self.dt_ns = round(dt_s * 1e9)
-        self.spin_ns = round(spin_s * 1e9)
+        self.spin = AdaptiveSpin(spin_s) if adaptive else AdaptiveSpin(spin_s, min_s=spin_s)
         self.overruns = 0
         self.last_start_ns: int | None = None
         lower_timer_slack()
+
+    @property
+    def spin_ns(self) -> int:
+        """The spin before the next deadline (ns)."""
+        return self.spin.ns
 
     def deadline_ns(self, k: int) -> int:
         return self.t0_ns + k * self.dt_ns
@@ -41,13 +76,16 @@ class Pacer:
     def wait(self, k: int) -> tuple[int, float]:
         """Block until tick k is due; returns (start time ns, period since the last start s)."""
         due = self.deadline_ns(k)
+        spin = self.spin
         while True:
             now = time.monotonic_ns()
             left = due - now
             if left <= 0:
                 break
-            if left > self.spin_ns:
-                time.sleep((left - self.spin_ns) / 1e9)
+            if left > spin.ns:
+                wake = due - spin.ns
+                time.sleep((left - spin.ns) / 1e9)
+                spin.observe(time.monotonic_ns() - wake)
         period = 0.0 if self.last_start_ns is None else (now - self.last_start_ns) / 1e9
         self.last_start_ns = now
         return now, period

@@ -10,6 +10,7 @@ the distributed run compute the same trajectory.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -60,25 +61,46 @@ class ReleaseBuffer:
     def __init__(self, initial: Held) -> None:
         self.held = initial
         self.pending: list[tuple[int, int, float, Remote]] = []
+        # pending in non-decreasing release-tick order (a FIFO channel, the usual case): then the
+        # due items are a prefix, taken in arrival order without scanning the rest
+        self._sorted = True
         self.discarded = 0
         self.used = 0
 
     def add(self, release_tick: int, seq: int, t_send_s: float, remote: Remote) -> None:
-        self.pending.append((release_tick, seq, t_send_s, remote))
+        p = self.pending
+        if p and release_tick < p[-1][0]:
+            self._sorted = False
+        p.append((release_tick, seq, t_send_s, remote))
+
+    def _use(self, item: tuple[int, int, float, Remote]) -> None:
+        if item[1] > self.held.seq:
+            self.held = Held(item[1], item[2], item[3])
+            self.used += 1
+        else:
+            self.discarded += 1
 
     def take(self, k: int) -> Held:
-        if self.pending:
-            keep = []
-            for item in self.pending:
-                if item[0] <= k:
-                    if item[1] > self.held.seq:
-                        self.held = Held(item[1], item[2], item[3])
-                        self.used += 1
-                    else:
-                        self.discarded += 1
-                else:
-                    keep.append(item)
-            self.pending = keep
+        p = self.pending
+        if not p:
+            return self.held
+        if self._sorted:
+            j = 0
+            while j < len(p) and p[j][0] <= k:
+                self._use(p[j])
+                j += 1
+            if j:
+                del p[:j]
+            return self.held
+        # any order: every due item in arrival order, the others kept in order
+        keep = []
+        for item in p:
+            if item[0] <= k:
+                self._use(item)
+            else:
+                keep.append(item)
+        self.pending = keep
+        self._sorted = all(a[0] <= b[0] for a, b in zip(keep, keep[1:], strict=False))
         return self.held
 
 
@@ -105,6 +127,12 @@ class SiteEngine:
         self.buf = TraceBuffer(site, self.n, trace_capacity)
         self.counts = {"saturated": 0, "speed_over": 0, "joint_limit": 0, "age_over_dbar": 0}
         self.dbar_remote = plan.dbar[other(site)]  # the delay bound of the samples we receive
+        # constants of the per-tick checks, computed once (the same floats as written inline)
+        self._g_scale = 1.0 + self.grav_err
+        self._lower_tol = self.lower - 1e-6
+        self._upper_tol = self.upper + 1e-6
+        self._vbar2 = self.vbar * self.vbar
+        self._age_limit = self.dbar_remote * (1 + 1e-9) + 1e-12
         self.hold_damping = sc.run.hold_damping_nms
 
     def decoupled_remote(self, last: Held) -> Held:
@@ -130,54 +158,42 @@ class SiteEngine:
         ``c`` back to 1 on recovery so that re-coupling makes no torque jump. ``held`` is then
         the site's own proxy (decoupled from the remote one), see ``decoupled_remote``."""
         t = k * self.dt
-        q, qd = self.robot.state()
+        rb = self.robot
+        q, qd = rb.state()
         obs = Observation(q, qd)
         out = self.ctrl.outgoing(self.state, obs)
         tau, self.state = self.ctrl.step(self.state, obs, held.remote)
         if coupling < 1.0:
             tau = coupling * tau - (1.0 - coupling) * self.hold_damping * qd
         applied, measured = self.agent.torque(t, q, qd)
-        g = self.robot.gravity(q)
-        cmd = tau + (1.0 + self.grav_err) * g
+        g = rb.gravity(q)
+        cmd = tau + self._g_scale * g
         sat = False
         if self.tau_lim is not None:
             clipped = np.clip(cmd, -self.tau_lim, self.tau_lim)
-            sat = bool(np.any(clipped != cmd))
+            sat = bool(np.count_nonzero(clipped != cmd))
             cmd = clipped
         total = cmd + applied
         for _ in range(self.substeps):
-            self.robot.apply_torque(total)
-            self.robot.step()
+            rb.apply_torque(total)
+            rb.step()
         # external torque in the bound checks: the agent's plus the gravity-compensation error
         ext = measured + self.grav_err * g if self.grav_err else measured
         age = (t if t_now_s is None else t_now_s) - held.t_send_s
-        speed_over = float(qd @ qd) > self.vbar * self.vbar
-        jl = bool(np.any(q < self.lower - 1e-6) or np.any(q > self.upper + 1e-6))
+        speed_over = float(qd.dot(qd)) > self._vbar2
+        jl = bool(np.count_nonzero(q < self._lower_tol) or np.count_nonzero(q > self._upper_tol))
         # the held sample is used until the next tick: the proof needs age + dt <= dbar
-        age_over = age + self.dt > self.dbar_remote * (1 + 1e-9) + 1e-12
-        self.counts["saturated"] += sat
-        self.counts["speed_over"] += speed_over
-        self.counts["joint_limit"] += jl
-        self.counts["age_over_dbar"] += age_over
-        b = self.buf
-        i = b.row(k)
-        c = b.cols
-        c["q"][i] = q
-        c["qd"][i] = qd
-        c["qh"][i] = out.q
-        c["qhd"][i] = out.qd
-        c["tau"][i] = tau
-        c["tau_cmd"][i] = cmd
-        c["tau_ext"][i] = ext
-        c["remote_q"][i] = held.remote.q
-        c["M"][i] = self.robot.mass_matrix(q)
-        c["age_s"][i] = age
-        c["V2"][i] = self.v2.push(out.qd)
-        c["saturated"][i] = sat
-        c["speed_over"][i] = speed_over
-        c["joint_limit"][i] = jl
-        c["tau_ext_norm"][i] = float(np.linalg.norm(ext))
-        c["overrun"][i] = overrun
-        c["period_s"][i] = period_s
-        c["hold"][i] = hold
+        age_over = age + self.dt > self._age_limit
+        counts = self.counts
+        counts["saturated"] += sat
+        counts["speed_over"] += speed_over
+        counts["joint_limit"] += jl
+        counts["age_over_dbar"] += age_over
+        # one row: VEC_FIELDS = q, qd, qh, qhd, tau, tau_ext, tau_cmd, remote_q; then M; then
+        # SCALAR_FIELDS = age_s, V2, saturated, speed_over, joint_limit, tau_ext_norm, overrun,
+        # period_s, hold (|ext| = sqrt(ext . ext), what np.linalg.norm computes)
+        self.buf.put_row(
+            k, (q, qd, out.q, out.qd, tau, ext, cmd, held.remote.q), rb.mass_matrix(q),
+            (age, self.v2.push(out.qd), sat, speed_over, jl, math.sqrt(ext.dot(ext)), overrun,
+             period_s, hold))
         return out

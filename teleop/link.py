@@ -325,6 +325,12 @@ class Mailbox:
     for several mailboxes at once. The queue is bounded (`maxlen`); what overflows drops the
     oldest payload and is counted in `dropped`. `close()` undeclares the subscriber (a callback
     subscriber left declared hangs interpreter exit) and wakes every waiter; it never raises.
+
+    `direct=True` runs the (short) callback on Zenoh's receive thread instead of a Python thread
+    of its own: one thread wake-up less per message (~50 us of CPU each on the 2-core VM, see
+    bench/README.md). Only for a process whose other threads release the GIL often (a site
+    loop with a short switch interval): while the callback waits for the GIL, that session
+    receives nothing else.
     """
 
     def __init__(
@@ -334,6 +340,7 @@ class Mailbox:
         *,
         maxlen: int | None = 100_000,
         wakeup: threading.Event | None = None,
+        direct: bool = False,
     ) -> None:
         self.key = key
         self._q: deque[bytes] = deque(maxlen=maxlen)
@@ -342,7 +349,9 @@ class Mailbox:
         self._closed = False
         self.received = 0
         self.dropped = 0
-        self._sub: Any = session.declare_subscriber(key, self._on_sample)
+        handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct \
+            else self._on_sample
+        self._sub: Any = session.declare_subscriber(key, handler)
 
     def _on_sample(self, sample: Any) -> None:
         payload = sample.payload.to_bytes()
@@ -402,6 +411,46 @@ class Mailbox:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
+
+
+class Listener:
+    """A subscriber that hands every payload to `on_payload(bytes)` on Zenoh's own receive
+    thread (no queue, no Python callback thread, no wakeup of another thread): for a process
+    whose work per message is short and is the whole job (the middleman forwarding samples).
+
+    An exception raised by `on_payload` is kept in `error` (the first one) and counted in
+    `errors`; the owner checks it. `close()` undeclares (never raises); no call starts after it.
+    """
+
+    def __init__(self, session: Any, key: str, on_payload: Any) -> None:
+        self.key = key
+        self._fn = on_payload
+        self._closed = False
+        self.received = 0
+        self.errors = 0
+        self.error: BaseException | None = None
+        # indirect=False: run on the network thread instead of a dedicated Python thread
+        self._sub: Any = session.declare_subscriber(
+            key, zenoh.handlers.Callback(self._on_sample, indirect=False)
+        )
+
+    def _on_sample(self, sample: Any) -> None:
+        if self._closed:
+            return
+        self.received += 1
+        try:
+            self._fn(sample.payload.to_bytes())
+        except BaseException as exc:  # surfaced by the owner, never lost in Zenoh's thread
+            self.errors += 1
+            if self.error is None:
+                self.error = exc
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
 
 
 # ------------------------------------------------------------------------------------------------

@@ -87,7 +87,9 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
         agent = make_agent(plan, rb)
         closers: list[Any] = []
         try:
-            rx = link.Mailbox(ses, keys.rx(_direction_in(role)))
+            # the samples' callback on Zenoh's receive thread: one thread wake-up less per
+            # message (this loop releases the GIL often: sys.setswitchinterval in site_main)
+            rx = link.Mailbox(ses, keys.rx(_direction_in(role)), direct=True)
             closers.append(rx)
             ctl = link.Mailbox(ses, keys.start)
             closers.append(ctl)
@@ -176,6 +178,14 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     wall0 = time.monotonic()
     periods: list[float] = []
     wait_s = 0.0  # lockstep: blocked on the inbound horizon
+    # Lockstep: publish the samples in batches, one message each way per batch (the middleman
+    # answers a batch with one `delivers`). A batch is flushed every min_ticks(out) samples (the
+    # lookahead the other site has on ours: it cannot get further ahead than that anyway) and
+    # whenever this site must wait, so that the two never wait for each other. Smaller batches
+    # would hide the transport latency better, but on the 2-core VM each message costs more CPU
+    # than the wait costs time (bench/README.md).
+    batcher = wire.SampleBatcher(run=run, token=tok, src=role, n=n) if lockstep else None
+    batch_ticks = max(1, start.min_ticks.get(_direction_out(role), 1))
     guard = SafeHold(plan, opts, eng, watch, peer_keys)
 
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
@@ -207,6 +217,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             period = 0.0
             t_now = None
             if lockstep:
+                if horizon < k and batcher is not None and len(batcher):
+                    tx.put(batcher.encode())
                 last = time.monotonic()
                 t_wait0 = time.perf_counter()
                 while horizon < k:
@@ -242,8 +254,13 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 coupling, held = guard.check(k, t_now, held)
             out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling,
                            hold=coupling < 1.0)
-            tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
-                                             q=out.q, qd=out.qd))
+            if batcher is not None:
+                batcher.add(k, k * dt, out.q, out.qd)
+                if len(batcher) >= batch_ticks:
+                    tx.put(batcher.encode())
+            else:
+                tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
+                                                 q=out.q, qd=out.qd))
             if pacer is not None:
                 eng.buf.cols["overrun"][eng.buf.i - 1] = pacer.done(k)
             if eng.buf.full:
@@ -253,6 +270,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
         else:
             k = N
     finally:
+        if batcher is not None and len(batcher):
+            tx.put(batcher.encode())
         tr = eng.buf.flush()
         if tr is not None:
             tele.put(encode_tele(run=run, token=tok, site=role, trace=tr))

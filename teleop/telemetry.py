@@ -74,15 +74,24 @@ class SiteTrace:
 
 
 class TraceBuffer:
-    """Preallocated rows; ``flush()`` hands out the filled rows as a SiteTrace."""
+    """Preallocated rows; ``flush()`` hands out the filled rows as a SiteTrace.
+
+    The columns in ``cols`` are views of two row-major blocks, one for the vector fields and M
+    (``VEC_FIELDS`` then M flattened) and one for the scalars (``SCALAR_FIELDS``), so that
+    ``put_row`` writes a whole tick with two copies instead of one per column.
+    """
 
     def __init__(self, site: Site, n: int, capacity: int) -> None:
         self.site, self.n, self.capacity = site, n, capacity
         self.tick = np.zeros(capacity, dtype=np.int64)
-        self.cols: dict[str, Arr] = {k: np.zeros((capacity, n)) for k in VEC_FIELDS}
-        self.cols["M"] = np.zeros((capacity, n, n))
-        for k in SCALAR_FIELDS:
-            self.cols[k] = np.zeros(capacity)
+        nv = len(VEC_FIELDS) * n
+        self._vec = np.zeros((capacity, nv + n * n))
+        self._scal = np.zeros((capacity, len(SCALAR_FIELDS)))
+        self.cols: dict[str, Arr] = {k: self._vec[:, j * n:(j + 1) * n]
+                                     for j, k in enumerate(VEC_FIELDS)}
+        self.cols["M"] = self._vec[:, nv:].reshape(capacity, n, n)  # a view, not a copy
+        for j, k in enumerate(SCALAR_FIELDS):
+            self.cols[k] = self._scal[:, j]
         self.i = 0
 
     @property
@@ -93,6 +102,15 @@ class TraceBuffer:
         i = self.i
         self.tick[i] = tick
         self.i += 1
+        return i
+
+    def put_row(self, tick: int, vecs: tuple[Arr, ...], M: Arr,
+                scalars: tuple[float, ...]) -> int:
+        """Write one tick: ``vecs`` are the ``VEC_FIELDS`` in order, ``M`` is n x n, ``scalars``
+        the ``SCALAR_FIELDS`` in order. Returns the row index."""
+        i = self.row(tick)
+        np.concatenate((*vecs, M.reshape(-1)), out=self._vec[i])
+        self._scal[i] = scalars
         return i
 
     def flush(self) -> SiteTrace | None:

@@ -14,6 +14,9 @@ must hold exactly these keys):
               int >= 0 | nil (nil in wall), delay_s: float >= 0 (the added delay scheduled)}],
               horizon int >= -1 | nil (lockstep: every sample of this stream with
               release_tick <= horizon has been delivered; nil in wall)
+    samples   (lockstep batch) src, seq0 int, t [float], q, qd bin (rows x n float64 LE)
+    delivers  (lockstep batch) src, seq [int], t [float], release_tick [int] | nil, delay_s
+              [float], q, qd bin, horizon int | nil (see "batches" below)
     hello     role str, pid int, host str
     start     t0_ns int (time.monotonic_ns of the middleman host at tick 0), dt_s float,
               clock "wall"|"lockstep", seed int, n_ticks int, min_ticks {"master_to_slave": int,
@@ -461,6 +464,7 @@ def decode_deliver(
     future_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S,
 ) -> Deliver | Reject:
     """Validate a deliver message and every sample inside it (`src`: the sending site's role).
+    A `delivers` batch gives the same `Deliver` (its items' `raw` is empty).
 
     A bad envelope rejects the whole message; a bad inner sample is kept as a `Reject` in its
     `Delivered.sample` so that the receiver can count it and still use the horizon.
@@ -471,6 +475,8 @@ def decode_deliver(
     env = _check_envelope(obj, run, token)
     if isinstance(env, Reject):
         return env
+    if env["kind"] == "delivers":
+        return _delivers_from_obj(env, n, src, now_s, future_tolerance_s)
     if env["kind"] != "deliver":
         return Reject("bad_schema", f"kind {env['kind'][:32]!r}, expected 'deliver'")
     if env.keys() != _DELIVER_KEYS:
@@ -508,6 +514,253 @@ def decode_deliver(
         )
         items.append(Delivered(sample=s, release_tick=rt, delay_s=d, raw=raw))
     return Deliver(items=tuple(items), horizon=horizon)
+
+
+# ------------------------------------------------------------------------------------------------
+# batches (lockstep): many samples of one stream in one message, columns instead of maps
+#
+#     samples   src, seq0 int >= 0 (the first seq; the rows are seq0, seq0 + 1, ...), t [float]
+#               (one send time per row), q, qd bin (rows x n float64 little-endian, row-major)
+#     delivers  src, seq [int], t [float], release_tick [int] | nil, delay_s [float] (one row
+#               per copy: a lost sample has none, a duplicate two), q, qd bin as in `samples`,
+#               horizon int >= -1 | nil (as in `deliver`)
+#
+# A site that can run ahead (a channel of k ticks minimum delay gives k ticks of lookahead)
+# publishes its samples in batches, and the middleman answers each batch with one `delivers`:
+# one message per direction per batch instead of one per tick. The values are the same float64
+# numbers as in single `sample` messages, so a batched run computes the same trajectory.
+
+MAX_BATCH_ROWS: Final = 4096
+_SAMPLES_KEYS: Final = frozenset({"v", "kind", "run", "tok", "src", "seq0", "t", "q", "qd"})
+_DELIVERS_KEYS: Final = frozenset(
+    {"v", "kind", "run", "tok", "src", "seq", "t", "release_tick", "delay_s", "q", "qd",
+     "horizon"}
+)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SampleBatch:
+    """Consecutive samples of one stream: row i is seq `seq0 + i`. Arrays are read-only."""
+
+    src: Role
+    seq0: int
+    t: tuple[float, ...]
+    q: FloatArray  # (rows, n)
+    qd: FloatArray
+    q_raw: bytes = field(repr=False)  # the bin columns as received (forwarded when unchanged)
+    qd_raw: bytes = field(repr=False)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def samples(
+        self, *, now_s: float | None = None,
+        future_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S,
+    ) -> list[Sample | Reject]:
+        """One `Sample` per row (or a `Reject`: non-finite values, a send time in the future)."""
+        return _rows(self.src, [self.seq0 + i for i in range(len(self.t))], self.t, self.q,
+                     self.qd, now_s, future_tolerance_s)
+
+
+def _rows(src: Role, seqs: Sequence[int], ts: Sequence[float], q: FloatArray, qd: FloatArray,
+          now_s: float | None, tol: float) -> list[Sample | Reject]:
+    ok = np.isfinite(q).all(axis=1) & np.isfinite(qd).all(axis=1)
+    finite: list[bool] = np.asarray(ok).tolist()
+    out: list[Sample | Reject] = []
+    for i, (seq, t) in enumerate(zip(seqs, ts, strict=True)):
+        if not finite[i]:
+            out.append(Reject("non_finite", f"row {i}: q or qd is not finite"))
+        elif now_s is not None and t > now_s + tol:
+            out.append(Reject("future_time", f"t = {t:.6f} s, now {now_s:.6f} s"))
+        else:
+            out.append(Sample(src=src, seq=seq, t=t, q=q[i], qd=qd[i]))
+    return out
+
+
+class SampleBatcher:
+    """Collects one site's consecutive samples for one `samples` message."""
+
+    def __init__(self, *, run: str, token: str, src: Role, n: int) -> None:
+        self.run, self.token, self.src, self.n = run, token, src, n
+        self._seq0 = -1
+        self._t: list[float] = []
+        self._q: list[FloatArray] = []
+        self._qd: list[FloatArray] = []
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, seq: int, t: float, q: FloatArray, qd: FloatArray) -> None:
+        if not self._t:
+            self._seq0 = int(seq)
+        elif seq != self._seq0 + len(self._t):
+            raise ValueError(f"seq {seq} does not follow {self._seq0 + len(self._t) - 1}")
+        self._t.append(float(t))
+        self._q.append(q)
+        self._qd.append(qd)
+
+    def encode(self) -> bytes:
+        """The batch as one message (then empty). Raises ValueError when empty."""
+        if not self._t:
+            raise ValueError("empty batch")
+        q = np.asarray(self._q, dtype="<f8").reshape(len(self._t), self.n)
+        qd = np.asarray(self._qd, dtype="<f8").reshape(len(self._t), self.n)
+        obj = _envelope("samples", self.run, self.token)
+        obj.update(src=self.src, seq0=self._seq0, t=self._t, q=q.tobytes(), qd=qd.tobytes())
+        self._t, self._q, self._qd = [], [], []
+        return _pack(obj)
+
+
+def encode_samples(
+    *, run: str, token: str, src: str, seq0: int, t: Sequence[float],
+    q: FloatArray, qd: FloatArray,
+) -> bytes:
+    """A `samples` message from (rows, n) arrays (`SampleBatcher` builds it row by row)."""
+    q = np.ascontiguousarray(q, dtype="<f8")
+    qd = np.ascontiguousarray(qd, dtype="<f8")
+    obj = _envelope("samples", run, token)
+    obj.update(src=src, seq0=int(seq0), t=[float(x) for x in t], q=q.tobytes(),
+               qd=qd.tobytes())
+    return _pack(obj)
+
+
+def encode_delivers(
+    *, run: str, token: str, src: str, seq: Sequence[int], t: Sequence[float],
+    release_tick: Sequence[int] | None, delay_s: Sequence[float], q: bytes, qd: bytes,
+    horizon: int | None,
+) -> bytes:
+    """A `delivers` message: one row per copy; `q`, `qd` are rows x n float64 LE bytes."""
+    obj = _envelope("delivers", run, token)
+    obj.update(src=src, seq=list(seq), t=list(t),
+               release_tick=None if release_tick is None else list(release_tick),
+               delay_s=[float(x) for x in delay_s], q=bytes(q), qd=bytes(qd), horizon=horizon)
+    return _pack(obj)
+
+
+def _matrix(raw: object, rows: int, n: int | None, name: str) -> tuple[FloatArray, int] | Reject:
+    """A bin column of `rows` x n float64 LE -> a read-only (rows, n) array and n."""
+    if type(raw) is not bytes:
+        return Reject("bad_schema", f"{name} is not bin")
+    if rows == 0:
+        return np.zeros((0, n or 0)), n or 0
+    if len(raw) % (8 * rows):
+        return Reject("bad_length", f"{name}: {len(raw)} bytes for {rows} rows")
+    width = len(raw) // (8 * rows)
+    if width == 0 or (n is not None and width != n):
+        return Reject("bad_length", f"{name} has {width} values per row, expected {n}")
+    return np.frombuffer(raw, dtype="<f8").reshape(rows, width), width
+
+
+def _float_column(x: object, rows: int | None, name: str) -> list[float] | Reject:
+    if type(x) is not list or (rows is not None and len(x) != rows):
+        return Reject("bad_length" if type(x) is list else "bad_schema", f"{name} column")
+    for e in x:
+        if type(e) is not float and type(e) is not int:
+            return Reject("bad_schema", f"{name} holds a {type(e).__name__}")
+    if not all(map(math.isfinite, x)):
+        return Reject("non_finite", f"{name} is not finite")
+    return [float(e) for e in x]
+
+
+def _src_field(env: dict[str, Any], src: str | None) -> Role | Reject:
+    s = env["src"]
+    if s not in ROLES:
+        return Reject("bad_schema", f"src {s!r:.40}")
+    if src is not None and s != src:
+        return Reject("bad_schema", f"src {s!r} on a {src!r} stream")
+    return s  # type: ignore[no-any-return]
+
+
+def _batch_from_obj(env: dict[str, Any], n: int | None, src: str | None) -> SampleBatch | Reject:
+    if env.keys() != _SAMPLES_KEYS:
+        return Reject("bad_schema", "samples keys")
+    s = _src_field(env, src)
+    if isinstance(s, Reject):
+        return s
+    seq0 = env["seq0"]
+    t = _float_column(env["t"], None, "t")
+    if isinstance(t, Reject):
+        return t
+    rows = len(t)
+    if not _is_int(seq0) or not 0 <= seq0 < _MAX_SEQ - rows:
+        return Reject("bad_schema", f"seq0 {seq0!r:.40}")
+    if not 0 < rows <= MAX_BATCH_ROWS:
+        return Reject("bad_length", f"{rows} rows")
+    q = _matrix(env["q"], rows, n, "q")
+    if isinstance(q, Reject):
+        return q
+    qd = _matrix(env["qd"], rows, q[1], "qd")
+    if isinstance(qd, Reject):
+        return qd
+    return SampleBatch(src=s, seq0=seq0, t=tuple(t), q=q[0], qd=qd[0], q_raw=env["q"],
+                       qd_raw=env["qd"])
+
+
+def decode_uplink(
+    buf: Buffer,
+    *,
+    run: str,
+    token: str,
+    n: int | None,
+    src: str | None = None,
+    now_s: float | None = None,
+    future_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S,
+) -> Sample | SampleBatch | Reject:
+    """What a site publishes to the middleman: a single `sample` (validated as `decode_sample`)
+    or a `samples` batch (its rows are checked by `SampleBatch.samples`)."""
+    big = isinstance(buf, bytes | bytearray | memoryview) and len(buf) > MAX_SAMPLE_BYTES
+    obj = _unpack(buf, MAX_MESSAGE_BYTES)
+    if isinstance(obj, dict) and obj.get("kind") == "samples":
+        env = _check_envelope(obj, run, token)
+        return env if isinstance(env, Reject) else _batch_from_obj(env, n, src)
+    if big:  # a single sample is checked exactly as decode_sample does
+        return Reject("bad_schema", f"{len(buf)} bytes is larger than {MAX_SAMPLE_BYTES}")
+    if isinstance(obj, Reject):
+        return obj
+    return _sample_from_obj(obj, run=run, token=token, n=n, src=src, now_s=now_s,
+                            future_tolerance_s=future_tolerance_s)
+
+
+def _delivers_from_obj(
+    env: dict[str, Any], n: int | None, src: str | None, now_s: float | None, tol: float
+) -> Deliver | Reject:
+    if env.keys() != _DELIVERS_KEYS:
+        return Reject("bad_schema", "delivers keys")
+    s = _src_field(env, src)
+    if isinstance(s, Reject):
+        return s
+    horizon = env["horizon"]
+    if horizon is not None and (not _is_int(horizon) or not -1 <= horizon < _MAX_SEQ):
+        return Reject("bad_schema", f"horizon {horizon!r:.40}")
+    seqs = env["seq"]
+    if type(seqs) is not list or len(seqs) > MAX_BATCH_ROWS:
+        return Reject("bad_schema", "seq column")
+    rows = len(seqs)
+    if not all(_is_int(x) and 0 <= x < _MAX_SEQ for x in seqs):
+        return Reject("bad_schema", "seq column")
+    t = _float_column(env["t"], rows, "t")
+    if isinstance(t, Reject):
+        return t
+    d = _float_column(env["delay_s"], rows, "delay_s")
+    if isinstance(d, Reject):
+        return d
+    if any(x < 0.0 for x in d):
+        return Reject("bad_schema", "delay_s < 0")
+    rt = env["release_tick"]
+    if rt is not None and (type(rt) is not list or len(rt) != rows
+                           or not all(_is_int(x) and 0 <= x < _MAX_SEQ for x in rt)):
+        return Reject("bad_schema", "release_tick column")
+    q = _matrix(env["q"], rows, n, "q")
+    if isinstance(q, Reject):
+        return q
+    qd = _matrix(env["qd"], rows, q[1], "qd")
+    if isinstance(qd, Reject):
+        return qd
+    samples = _rows(s, seqs, t, q[0], qd[0], now_s, tol)
+    rts: list[int | None] = list(rt) if rt is not None else [None] * rows
+    items = tuple(Delivered(sample=smp, release_tick=r, delay_s=x, raw=b"")
+                  for smp, r, x in zip(samples, rts, d, strict=True))
+    return Deliver(items=items, horizon=horizon)
 
 
 def _str_field(env: dict[str, Any], key: str, limit: int = 256) -> str | Reject:

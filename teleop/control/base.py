@@ -56,6 +56,7 @@ class Didi:
         sg = g.site(site)
         self.sigma = g.sigma
         self.c = c
+        self._sigma_c = self.sigma * self.c  # evaluated first in K's expression, as written
         self.P, self.D, self.K0 = sg.P, sg.D, sg.K0
         self.proxy = Proxy(M_hat=sg.M_hat, K_hat=sg.K_hat, D_hat=g.D_hat, P=sg.P,
                            P_hat=g.P_hat, sigma_hat=g.sigma_hat, dt_s=dt_s)
@@ -72,7 +73,7 @@ class Didi:
         q, qd = obs.q, obs.qd
         e = q - state.qh
         s = qd + self.sigma * e  # eq. 32
-        K = self.K0 + self.sigma * self.c * float(qd @ qd)  # K_i(q') = K0 + sigma c ||q'||^2 I
+        K = self.K0 + self._sigma_c * float(qd.dot(qd))  # K_i(q') = K0 + sigma c ||q'||^2 I
         tau = -K * s - self.P * e - self.D * qd  # eq. 34
         # only the received proxy *position* enters (eq. 28)
         return tau, self.proxy.step(state, q, remote.q)
@@ -87,6 +88,7 @@ class DidiDirect:
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
         self.sigma, self.c = g.sigma, c
+        self._sigma_c = self.sigma * self.c
         self.P, self.D, self.K0 = sg.P, sg.D, sg.K0
 
     def initial_state(self, q0: Vec) -> None:
@@ -99,7 +101,7 @@ class DidiDirect:
         q, qd = obs.q, obs.qd
         e = q - remote.q
         s = qd + self.sigma * e  # eq. 7
-        K = self.K0 + self.sigma * self.c * float(qd @ qd)
+        K = self.K0 + self._sigma_c * float(qd.dot(qd))
         return -K * s - self.P * e - self.D * qd, None  # eq. 10
 
 

@@ -48,15 +48,15 @@ class Proxy:
             E = scipy.linalg.expm(big * dt_s)
             self.Ad[k] = E[:2, :2]
             self.Bd[k] = E[:2, 2:]
-        # unpack to flat vectors for a fast step (n is 2..7: avoid einsum overhead)
-        self._a00, self._a01 = self.Ad[:, 0, 0].copy(), self.Ad[:, 0, 1].copy()
-        self._a10, self._a11 = self.Ad[:, 1, 0].copy(), self.Ad[:, 1, 1].copy()
-        self._b00, self._b01 = self.Bd[:, 0, 0].copy(), self.Bd[:, 0, 1].copy()
-        self._b10, self._b11 = self.Bd[:, 1, 0].copy(), self.Bd[:, 1, 1].copy()
+        # Both rows of x+ = Ad x + Bd u at once, per joint (n is 2..7: no einsum or matmul):
+        # row r of c_j is the coefficient of the j-th input (qh, qhd, q, qh_remote) in qh+ (r=0)
+        # and qhd+ (r=1); each element is summed in the same order as written out per row.
+        self._c0 = np.stack([self.Ad[:, 0, 0], self.Ad[:, 1, 0]])
+        self._c1 = np.stack([self.Ad[:, 0, 1], self.Ad[:, 1, 1]])
+        self._c2 = np.stack([self.Bd[:, 0, 0], self.Bd[:, 1, 0]])
+        self._c3 = np.stack([self.Bd[:, 0, 1], self.Bd[:, 1, 1]])
 
     def step(self, x: ProxyState, q: Vec, qh_remote: Vec) -> ProxyState:
         """Advance one period with q_i and qh_jd held."""
-        qh, qhd = x.qh, x.qhd
-        qh_n = self._a00 * qh + self._a01 * qhd + self._b00 * q + self._b01 * qh_remote
-        qhd_n = self._a10 * qh + self._a11 * qhd + self._b10 * q + self._b11 * qh_remote
-        return ProxyState(qh_n, qhd_n)
+        nxt = self._c0 * x.qh + self._c1 * x.qhd + self._c2 * q + self._c3 * qh_remote
+        return ProxyState(nxt[0], nxt[1])
