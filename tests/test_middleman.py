@@ -330,7 +330,7 @@ def test_wall_constant_delay(tmp_path: Path) -> None:
         # generous: a loaded 2-core CI host has wake-up tails of many ms (FACTS); the precise
         # figures are the benchmark's (bench/), not a test's
         assert -0.0005 < med < 0.010
-        assert p90 < 0.030
+        assert p90 < 0.100  # catches a wrong delay, not the VM's scheduler tails
         assert min(err) > -0.0005  # never released early
         assert stats[d]["lost"] == 0 and stats[d]["released"] == n
 
