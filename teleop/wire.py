@@ -41,7 +41,7 @@ import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final, Literal, TypeAlias
+from typing import Any, Final, Literal, TypeAlias, get_args
 
 import msgpack
 import numpy as np
@@ -60,17 +60,7 @@ RejectReason = Literal[
     "stale_seq",
     "future_time",
 ]
-REJECT_REASONS: Final[tuple[RejectReason, ...]] = (
-    "not_msgpack",
-    "bad_version",
-    "bad_schema",
-    "bad_length",
-    "non_finite",
-    "wrong_run",
-    "bad_token",
-    "stale_seq",
-    "future_time",
-)
+REJECT_REASONS: Final[tuple[RejectReason, ...]] = get_args(RejectReason)
 Role = Literal["master", "slave"]
 ROLES: Final[tuple[Role, Role]] = ("master", "slave")
 DirectionName = Literal["master_to_slave", "slave_to_master"]
