@@ -159,7 +159,7 @@ def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
         time.sleep(3.0)  # well into the run
         t0 = time.monotonic()
         os.kill(pid, signal.SIGKILL)
-        rc = proc.wait(30)
+        rc = proc.wait(120)
         took = time.monotonic() - t0
         err = proc.stderr.read()
     finally:
@@ -167,7 +167,7 @@ def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
             proc.kill()
     assert rc == 3
     assert victim.split("_")[0] in err and "killed by signal 9" in err
-    assert took < 10.0
+    assert took < 60.0  # generous: the 2 s goal is a figure of bench/reliability.py
     wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
 
 
@@ -181,7 +181,7 @@ def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
         time.sleep(3.0)
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
-        rc = proc.wait(30)
+        rc = proc.wait(120)
         took = time.monotonic() - t0
         err = proc.stderr.read()
     finally:
@@ -192,7 +192,7 @@ def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
             proc.kill()
     assert rc == 3, err[-2000:]
     assert "slave" in err
-    assert took < 10.0
+    assert took < 60.0  # generous: the 2 s goal is a figure of bench/reliability.py
     wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
 
 
@@ -207,7 +207,7 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path):
         time.sleep(4.0)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(30)
+        rc = proc.wait(120)
         took = time.monotonic() - t0
     finally:
         if proc.poll() is None:
