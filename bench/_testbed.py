@@ -12,6 +12,7 @@ import argparse
 import os
 import secrets
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -106,10 +107,27 @@ def _namespace(scenario: str, extra: list[str]) -> argparse.Namespace:
     return p.parse_args(["run", scenario, *extra])
 
 
+class FinalsLost(RuntimeError):
+    """The sites exited 0 but a final report never reached the launcher (seen about once in
+    30 short wall runs, before and after the performance work: a message published just before
+    the session closes can be lost)."""
+
+
 def run_testbed(scenario: str | Path, *, clock: str | None = None,
                 duration_s: float | None = None, save_rrd: str | None = None,
                 netem_args: list[str] | None = None, timeout_s: float = 300.0) -> RunResult:
-    """One `teleop run` with the given overrides; raises RuntimeError when it fails."""
+    """One `teleop run` with the given overrides (once more if a final report was lost);
+    raises RuntimeError when it fails."""
+    try:
+        return _run_once(scenario, clock, duration_s, save_rrd, netem_args, timeout_s)
+    except FinalsLost as e:
+        print(f"bench: {e}; running it again", file=sys.stderr)
+        return _run_once(scenario, clock, duration_s, save_rrd, netem_args, timeout_s)
+
+
+def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
+              save_rrd: str | None, netem_args: list[str] | None,
+              timeout_s: float) -> RunResult:
     extra = []
     if clock:
         extra += ["--clock", clock]
@@ -173,7 +191,7 @@ def run_testbed(scenario: str | Path, *, clock: str | None = None,
                         # as the launcher: the sites are gone, their final reports may still
                         # be on the way
                         if not col.wait_final(timeout_s=10.0):
-                            raise RuntimeError(f"sites exited but final reports came from "
+                            raise FinalsLost(f"sites exited but final reports came from "
                                                f"{sorted(col.finals)} only, netstats from "
                                                f"{sorted(col.netstats)}")
                         break

@@ -216,7 +216,7 @@ class ReleaseThread(threading.Thread):
 
     Waits on a Condition until a spin before the earliest release (with the thread's timer
     slack lowered to 1 ns), then spins on `time.monotonic_ns()`. The spin adapts
-    (`teleop.clock.AdaptiveSpin`): just over the recent worst oversleep of the wait, at most
+    (`teleop.clock.AdaptiveSpin`): a running 95th percentile of the wait's oversleep, at most
     `spin_s`; a fixed 200 us per release at 2 kHz is ~40 % of a core. A message scheduled for
     the past is published at once.
     """

@@ -5,8 +5,10 @@ deadline (with the timer slack lowered, FACTS.md), then spins the last stretch, 
 drifts: a late tick does not shift the ones after it. A tick whose work ends after the next
 deadline is an overrun; overruns are counted, never hidden.
 
-The spin is as short as the machine allows (``AdaptiveSpin``): just over the recent worst
-oversleep of a timed sleep, between ``SPIN_MIN_S`` and the pacer's ``spin_s``. A fixed 200 us
+The spin is as short as the machine allows (``AdaptiveSpin``): a running 95th percentile of the
+oversleep of a timed sleep plus a margin, between ``SPIN_MIN_S`` and the pacer's ``spin_s``.
+(Not the worst case: a preempted sleep oversleeps by milliseconds, which no spin within budget
+absorbs, and tracking those would keep the spin at its maximum on any loaded host.) A fixed 200 us
 spin per 1 ms tick is 20 % of a core per loop, which a 2-core host running three processes does
 not have to spare; a shorter spin also holds the GIL for less time before a tick, when a receive
 callback may be queueing the sample this tick should use. (The spin does not yield the GIL with
@@ -20,8 +22,9 @@ import time
 
 SPIN_S = 0.0002  # spin at most the last 200 us before a deadline
 SPIN_MIN_S = 30e-6  # ... and at least this long
-SPIN_MARGIN_S = 20e-6  # above the recent worst oversleep
-SPIN_DECAY = 0.995  # per sleep: the remembered worst oversleep halves in ~140 ticks
+SPIN_MARGIN_S = 20e-6  # above the oversleep percentile
+SPIN_QUANTILE = 0.95  # of the oversleep, tracked by stochastic approximation ...
+SPIN_STEP_S = 4e-6  # ... in steps of this size (up q * step, down (1 - q) * step)
 PR_SET_TIMERSLACK = 29
 
 
@@ -35,22 +38,28 @@ def lower_timer_slack(ns: int = 1) -> bool:
 
 
 class AdaptiveSpin:
-    """How long to spin before a deadline: the recent worst oversleep of a timed sleep (a
-    maximum that decays by `decay` per observation) plus `margin_s`, within [min_s, max_s]."""
+    """How long to spin before a deadline: the `quantile` of the oversleep of a timed sleep
+    (a running estimate: up by quantile * step when a sleep oversleeps it, down by
+    (1 - quantile) * step otherwise) plus `margin_s`, within [min_s, max_s]."""
 
     def __init__(self, max_s: float = SPIN_S, *, min_s: float = SPIN_MIN_S,
-                 margin_s: float = SPIN_MARGIN_S, decay: float = SPIN_DECAY) -> None:
+                 margin_s: float = SPIN_MARGIN_S, quantile: float = SPIN_QUANTILE,
+                 step_s: float = SPIN_STEP_S) -> None:
         self.max_ns = round(max_s * 1e9)
         self.min_ns = min(round(min_s * 1e9), self.max_ns)
         self.margin_ns = round(margin_s * 1e9)
-        self.decay = decay
-        self._worst = float(self.max_ns)  # start cautious: the full spin until measured
+        self._up = quantile * step_s * 1e9
+        self._down = (1.0 - quantile) * step_s * 1e9
+        self._q = float(self.max_ns)  # start cautious: the full spin until measured
         self.ns = self.max_ns
 
     def observe(self, oversleep_ns: int) -> None:
         """A timed sleep that should have ended `oversleep_ns` earlier than it did."""
-        self._worst = max(float(oversleep_ns), self._worst * self.decay)
-        self.ns = min(self.max_ns, max(self.min_ns, int(self._worst) + self.margin_ns))
+        if oversleep_ns > self._q:
+            self._q = min(self._q + self._up, float(self.max_ns))
+        else:
+            self._q = max(self._q - self._down, 0.0)
+        self.ns = min(self.max_ns, max(self.min_ns, int(self._q) + self.margin_ns))
 
 
 class Pacer:

@@ -590,9 +590,17 @@ class SampleBatcher:
         self._qd.append(qd)
 
     def encode(self) -> bytes:
-        """The batch as one message (then empty). Raises ValueError when empty."""
+        """The batch as one message (then empty): a single `sample` for one row (cheaper to
+        encode and decode at both ends; with 1 tick of lookahead every batch is one row),
+        `samples` for more. Raises ValueError when empty."""
         if not self._t:
             raise ValueError("empty batch")
+        if len(self._t) == 1:
+            out = encode_sample_values(run=self.run, token=self.token, src=self.src,
+                                       seq=self._seq0, t=self._t[0], q=self._q[0],
+                                       qd=self._qd[0])
+            self._t, self._q, self._qd = [], [], []
+            return out
         q = np.asarray(self._q, dtype="<f8").reshape(len(self._t), self.n)
         qd = np.asarray(self._qd, dtype="<f8").reshape(len(self._t), self.n)
         obj = _envelope("samples", self.run, self.token)
