@@ -72,6 +72,7 @@ class RunResult:
     startup_s: float  # launcher start to the middleman's start message
     cpu_loop_s: dict[str, float] = field(default_factory=dict)  # per process, over the loop
     threads_cpu_s: dict[str, dict[str, float]] = field(default_factory=dict)  # whole life
+    threads_cpu0_s: dict[str, dict[str, float]] = field(default_factory=dict)  # at the start
     recorded: bool = False
 
     @property
@@ -167,6 +168,7 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
                 cpu0: dict[str, float] = {}
                 cpu_last: dict[str, float] = {}
                 threads: dict[str, dict[str, float]] = {}
+                threads0: dict[str, dict[str, float]] = {}
                 t_started = None
                 deadline = time.monotonic() + timeout_s
                 while True:
@@ -174,6 +176,7 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
                     if col.started and t_started is None:
                         t_started = time.monotonic()
                         cpu0 = {n: _cpu_s(p) or 0.0 for n, p in pids.items()}
+                        threads0 = {n: _threads_cpu_s(p) for n, p in pids.items()}
                     for n, p in pids.items():
                         c = _cpu_s(p)
                         if c is not None:
@@ -212,7 +215,7 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
             netrecs=dict(col.netrecs), traces=traces, wall_total_s=wall, loop_s=loop_s,
             startup_s=(t_started or t_start) - t_start,
             cpu_loop_s={n: cpu_last.get(n, 0.0) - cpu0.get(n, 0.0) for n in pids},
-            threads_cpu_s=threads, recorded=rec is not None)
+            threads_cpu_s=threads, threads_cpu0_s=threads0, recorded=rec is not None)
     finally:
         run_cli.stop_children(children)
         if ok:

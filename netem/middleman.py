@@ -45,6 +45,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from netem.models import Channel, direction_seed, ticks
 from teleop import link, wire
 from teleop.clock import AdaptiveSpin
@@ -169,6 +171,17 @@ class RecordBatch:
             self.t_recv_s.append(t_recv)
             self.delays_s.append(delays)
             self.release_tick.append(rts)
+
+    def add_many(self, recs: list[tuple[int, float, list[float], list[int]]],
+                 t_recv: float) -> None:
+        """`add` for several samples received together: (seq, t_send, delays, rts) each."""
+        with self._lock:
+            for seq, t_send, delays, rts in recs:
+                self.seq.append(seq)
+                self.t_send_s.append(t_send)
+                self.t_recv_s.append(t_recv)
+                self.delays_s.append(delays)
+                self.release_tick.append(rts)
 
     def add_release(self, seq: int, lateness: float) -> None:
         with self._lock:
@@ -768,36 +781,67 @@ class _Middleman:
     def _on_batch(self, d: _Dir, b: wire.SampleBatch, t_recv: float) -> None:
         """A site's batch of consecutive samples: each row is decided as a single sample would
         be; in lockstep one `delivers` answers the whole batch (horizon: the last row's)."""
-        rows = b.samples(now_s=None if self.lockstep else t_recv,
-                         future_tolerance_s=self.future_tolerance_s)
-        dt = self.dt_s
-        idx: list[int] = []
-        rts_out: list[int] = []
-        delays_out: list[float] = []
-        last = -1
-        for i, row in enumerate(rows):
+        if self.lockstep:
+            self._on_batch_lockstep(d, b, t_recv)
+            return
+        rows = b.samples(now_s=t_recv, future_tolerance_s=self.future_tolerance_s)
+        for row in rows:
             s = d.inbox.admit(row)
             if isinstance(s, wire.Reject):
                 d.stats.rejected[s.reason] += 1
                 d.batch.add_reject(s.reason)
                 continue
             d.stats.received += 1
-            if not self.lockstep:
-                self._schedule_wall(d, s, wire.encode_sample(s, run=self.run_id,
-                                                             token=self.token), t_recv)
+            self._schedule_wall(d, s, wire.encode_sample(s, run=self.run_id, token=self.token),
+                                t_recv)
+
+    def _on_batch_lockstep(self, d: _Dir, b: wire.SampleBatch, t_recv: float) -> None:
+        """The lockstep hot path of `_on_batch`: the same checks, decisions and records as
+        `Inbox.admit` and `_on_sample` per row, without a `Sample` object per row, and the
+        records appended under one lock (on the 2-core VM this runs on the critical path of
+        both sites: bench/README.md)."""
+        finite: list[bool] = np.asarray(np.isfinite(b.q).all(axis=1)
+                                        & np.isfinite(b.qd).all(axis=1)).tolist()
+        inbox, stats, channel = d.inbox, d.stats, d.channel
+        width = b.q.shape[1]
+        dt = self.dt_s
+        newest = inbox.newest.get(b.src, -1)
+        idx: list[int] = []
+        rts_out: list[int] = []
+        delays_out: list[float] = []
+        recs: list[tuple[int, float, list[float], list[int]]] = []
+        for i in range(len(b)):
+            seq = b.seq0 + i
+            reason: wire.RejectReason | None = None
+            if not finite[i]:
+                reason = "non_finite"
+            elif seq <= newest:
+                reason = "stale_seq"
+            elif inbox.n is not None and width != inbox.n:
+                reason = "bad_length"
+            if reason is not None:
+                inbox.rejects[reason] += 1
+                stats.rejected[reason] += 1
+                d.batch.add_reject(reason)
                 continue
-            t_send = s.seq * dt
-            delays = d.channel.decide(s.seq, t_send)
-            rts = [s.seq + ticks(x, dt) for x in delays]
-            d.stats.decided([float(r) for r in rts])
-            d.stats.delays_s.extend(delays)
-            d.batch.add(s.seq, t_send, t_recv, delays, rts)
+            if inbox.n is None:
+                inbox.n = width  # the first admitted sample fixes n (as Inbox.admit)
+            newest = seq
+            inbox.accepted += 1
+            stats.received += 1
+            t_send = seq * dt
+            delays = channel.decide(seq, t_send)
+            rts = [seq + ticks(x, dt) for x in delays]
+            stats.decided([float(r) for r in rts])
+            stats.delays_s.extend(delays)
+            recs.append((seq, t_send, delays, rts))
             idx.extend([i] * len(rts))
             rts_out.extend(rts)
             delays_out.extend(delays)
-            last = s.seq
-        if not self.lockstep or last < 0:
+        if not recs:
             return
+        inbox.newest[b.src] = newest
+        d.batch.add_many(recs, t_recv)
         if idx == list(range(len(b))):  # every row once: forward the columns as they came
             q_raw, qd_raw = b.q_raw, b.qd_raw
         else:
@@ -808,10 +852,10 @@ class _Middleman:
                 run=self.run_id, token=self.token, src=d.src,
                 seq=[b.seq0 + i for i in idx], t=[b.t[i] for i in idx],
                 release_tick=rts_out, delay_s=delays_out, q=q_raw, qd=qd_raw,
-                horizon=last + d.channel.min_ticks,
+                horizon=newest + channel.min_ticks,
             )
         )
-        d.stats.released += len(idx)
+        stats.released += len(idx)
 
     def _flush_batches(self) -> None:
         for d in self.dirs.values():

@@ -191,17 +191,27 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
         nonlocal horizon
         for raw in msgs:
-            d = wire.decode_deliver(raw, run=run, token=tok, n=n, src=src, now_s=now_s)
+            d = wire.decode_deliver_columns(raw, run=run, token=tok, n=n, src=src, now_s=now_s)
             if isinstance(d, wire.Reject):
                 rejects[d.reason] += 1
                 continue
-            for it in d.items:
-                s = it.sample
-                if isinstance(s, wire.Reject):
-                    rejects[s.reason] += 1
-                    continue
-                rt = it.release_tick if (lockstep and it.release_tick is not None) else -1
-                inbox.add(rt, s.seq, s.t, Remote(np.asarray(s.q), np.asarray(s.qd)))
+            if isinstance(d, wire.DeliverColumns):  # a lockstep batch: no object per row
+                add = inbox.add
+                rts = d.release_tick if lockstep else None
+                q, qd, seqs, ts, reason = d.q, d.qd, d.seq, d.t, d.reason
+                for i, ok in enumerate(d.ok):
+                    if ok:
+                        add(-1 if rts is None else rts[i], seqs[i], ts[i], Remote(q[i], qd[i]))
+                    else:
+                        rejects[reason[i] or "bad_schema"] += 1
+            else:
+                for it in d.items:
+                    s = it.sample
+                    if isinstance(s, wire.Reject):
+                        rejects[s.reason] += 1
+                        continue
+                    rt = it.release_tick if (lockstep and it.release_tick is not None) else -1
+                    inbox.add(rt, s.seq, s.t, Remote(np.asarray(s.q), np.asarray(s.qd)))
             if d.horizon is not None and d.horizon > horizon:
                 horizon = d.horizon
 

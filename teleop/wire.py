@@ -719,9 +719,32 @@ def decode_uplink(
                             future_tolerance_s=future_tolerance_s)
 
 
-def _delivers_from_obj(
+@dataclass(frozen=True, slots=True, eq=False)
+class DeliverColumns:
+    """A validated `delivers` batch as columns (one row per copy), for a receiver that adds the
+    rows to its buffer without a `Sample` and a `Delivered` object per row (the lockstep hot
+    path: `decode_deliver` builds those from the same columns). `ok[i]` is False for a row whose
+    q or qd is not finite (`non_finite`) or whose send time is in the future (`future_time`):
+    `reason[i]` says which; the receiver counts it and still uses the horizon."""
+
+    src: Role
+    seq: list[int]
+    t: list[float]
+    release_tick: list[int] | None
+    delay_s: list[float]
+    q: FloatArray  # (rows, n), read-only
+    qd: FloatArray
+    ok: list[bool]
+    reason: list[RejectReason | None]
+    horizon: int | None
+
+    def __len__(self) -> int:
+        return len(self.seq)
+
+
+def _delivers_columns(
     env: dict[str, Any], n: int | None, src: str | None, now_s: float | None, tol: float
-) -> Deliver | Reject:
+) -> DeliverColumns | Reject:
     if env.keys() != _DELIVERS_KEYS:
         return Reject("bad_schema", "delivers keys")
     s = _src_field(env, src)
@@ -754,11 +777,53 @@ def _delivers_from_obj(
     qd = _matrix(env["qd"], rows, q[1], "qd")
     if isinstance(qd, Reject):
         return qd
-    samples = _rows(s, seqs, t, q[0], qd[0], now_s, tol)
-    rts: list[int | None] = list(rt) if rt is not None else [None] * rows
+    finite: list[bool] = np.asarray(np.isfinite(q[0]).all(axis=1)
+                                    & np.isfinite(qd[0]).all(axis=1)).tolist()
+    reason: list[RejectReason | None] = [None if f else "non_finite" for f in finite]
+    if now_s is not None:
+        limit = now_s + tol
+        for i, ti in enumerate(t):
+            if reason[i] is None and ti > limit:
+                reason[i] = "future_time"
+    ok = [r is None for r in reason]
+    return DeliverColumns(src=s, seq=seqs, t=t, release_tick=rt, delay_s=d, q=q[0], qd=qd[0],
+                          ok=ok, reason=reason, horizon=horizon)
+
+
+def _delivers_from_obj(
+    env: dict[str, Any], n: int | None, src: str | None, now_s: float | None, tol: float
+) -> Deliver | Reject:
+    c = _delivers_columns(env, n, src, now_s, tol)
+    if isinstance(c, Reject):
+        return c
+    samples = _rows(c.src, c.seq, c.t, c.q, c.qd, now_s, tol)
+    rts: list[int | None] = list(c.release_tick) if c.release_tick is not None \
+        else [None] * len(c)
     items = tuple(Delivered(sample=smp, release_tick=r, delay_s=x, raw=b"")
-                  for smp, r, x in zip(samples, rts, d, strict=True))
-    return Deliver(items=items, horizon=horizon)
+                  for smp, r, x in zip(samples, rts, c.delay_s, strict=True))
+    return Deliver(items=items, horizon=c.horizon)
+
+
+def decode_deliver_columns(
+    buf: Buffer,
+    *,
+    run: str,
+    token: str,
+    n: int | None,
+    src: str | None = None,
+    now_s: float | None = None,
+    future_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S,
+) -> DeliverColumns | Deliver | Reject:
+    """As `decode_deliver`, but a `delivers` batch comes back as `DeliverColumns` (same checks,
+    no per-row objects); a single `deliver` as a `Deliver`."""
+    obj = _unpack(buf, MAX_MESSAGE_BYTES)
+    if isinstance(obj, dict) and obj.get("kind") == "delivers":
+        env = _check_envelope(obj, run, token)
+        if isinstance(env, Reject):
+            return env
+        return _delivers_columns(env, n, src, now_s, future_tolerance_s)
+    return decode_deliver(buf, run=run, token=token, n=n, src=src, now_s=now_s,
+                          future_tolerance_s=future_tolerance_s)
 
 
 def _str_field(env: dict[str, Any], key: str, limit: int = 256) -> str | Reject:

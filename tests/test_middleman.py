@@ -360,3 +360,79 @@ def test_peer_lost_exit_code(tmp_path: Path) -> None:
             assert isinstance(msg, wire.Stop) and msg.reason.startswith("peer_lost:")
         finally:
             stop_mb.close()
+
+
+BATCH_TOML = """
+[run]
+control_rate_hz = 1000
+duration_s = 0.1
+clock = "lockstep"
+
+[network]
+delay_max_s = 0.05
+model = "uniform"
+min_s = 0.004
+max_s = 0.02
+loss = 0.1
+duplicate = 0.1
+"""
+
+
+def test_lockstep_batches_are_decided_row_by_row(tmp_path: Path) -> None:
+    """A `samples` batch gets exactly the decisions, records and rejects of its rows sent one by
+    one: a non-finite row and an old (stale) batch are counted and skipped, the seeded channel
+    is not advanced by them, and the one `delivers` answer carries the rows' values unchanged."""
+    seed, dt, d = 5, 0.001, "master_to_slave"
+    net = NetworkConfig.model_validate(tomllib.loads(BATCH_TOML)["network"])
+    replica = Channel(net.channel(d, clock="lockstep", dt_s=dt), direction_seed(seed, d))
+    keys = link.Keys(RUN)
+    rng = np.random.default_rng(0)
+    sent: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    with middleman(tmp_path, BATCH_TOML, clock="lockstep", seed=seed) as (proc, eps):
+        with link.open_session([], eps, mode="client") as session:
+            sites = FakeSites(session, keys)
+            try:
+                sites.handshake()
+
+                def send_batch(seq0: int, rows: int, bad: int | None = None) -> None:
+                    b = wire.SampleBatcher(run=RUN, token=TOKEN, src="master", n=N_DOF)
+                    for j in range(seq0, seq0 + rows):
+                        q, qd = rng.normal(size=N_DOF), rng.normal(size=N_DOF)
+                        if j == bad:
+                            q[0] = np.inf
+                        sent.setdefault(j, (q, qd))  # what a stale resend carries is dropped
+                        b.add(j, j * dt, q, qd)
+                    sites.tx[d].put(b.encode())
+
+                def answer() -> wire.DeliverColumns:
+                    buf = sites.rx[d].get(10.0)
+                    assert buf is not None, "no delivers"
+                    m = wire.decode_deliver_columns(buf, run=RUN, token=TOKEN, n=N_DOF,
+                                                    src="master")
+                    assert isinstance(m, wire.DeliverColumns), m
+                    return m
+
+                send_batch(0, 10, bad=3)
+                first = answer()
+                send_batch(5, 4)  # all stale: no answer, counted
+                send_batch(10, 10)
+                second = answer()
+                publish_stop(session, keys)
+                stats = sites.netstats(d)
+            finally:
+                sites.close()
+        assert proc.wait(10.0) == 0
+    got = [first, second]
+    for m, last in zip(got, (9, 19), strict=True):
+        assert m.horizon == last + replica.min_ticks
+    rows = [(s, rt, x, q, qd) for m in got for s, rt, x, q, qd in
+            zip(m.seq, m.release_tick or [], m.delay_s, m.q, m.qd, strict=True)]
+    expect = []
+    for j in [j for j in range(20) if j != 3]:
+        for x in replica.decide(j, j * dt):
+            expect.append((j, j + ticks(x, dt), x))
+    assert [(s, rt, x) for s, rt, x, _, _ in rows] == expect
+    for s, _, _, q, qd in rows:
+        assert q.tobytes() == sent[s][0].tobytes() and qd.tobytes() == sent[s][1].tobytes()
+    assert stats["received"] == 19
+    assert stats["rejected"] == {"non_finite": 1, "stale_seq": 4}

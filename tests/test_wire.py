@@ -429,3 +429,80 @@ def test_speed_is_fine_for_1khz(capsys: pytest.CaptureFixture[str]) -> None:
     with capsys.disabled():
         print(f"\nwire: encode {enc:.1f} us, decode {decs:.1f} us, decode_deliver {decd:.1f} us")
     assert enc < 100 and decs < 200 and decd < 400  # 1 kHz needs << 1000 us; catches blunders
+
+
+def _delivers(rows: int = 5, *, bad_row: int | None = None, t0: float = 0.0) -> bytes:
+    q = np.arange(rows * N, dtype=float).reshape(rows, N) * 0.01
+    qd = -q
+    if bad_row is not None:
+        q[bad_row, 1] = np.nan
+    return wire.encode_delivers(
+        run=RUN, token=TOK, src="master", seq=list(range(10, 10 + rows)),
+        t=[t0 + 0.001 * i for i in range(rows)], release_tick=[30 + i for i in range(rows)],
+        delay_s=[0.02] * rows, q=q.tobytes(), qd=qd.tobytes(), horizon=10 + rows + 19)
+
+
+def test_sample_batches_round_trip_bit_for_bit() -> None:
+    rng = np.random.default_rng(3)
+    b = wire.SampleBatcher(run=RUN, token=TOK, src="slave", n=N)
+    rows = [(rng.normal(size=N), rng.normal(size=N)) for _ in range(6)]
+    for i, (q, qd) in enumerate(rows):
+        b.add(40 + i, (40 + i) * 1e-3, q, qd)
+    m = wire.decode_uplink(b.encode(), run=RUN, token=TOK, n=N, src="slave")
+    assert isinstance(m, wire.SampleBatch) and len(b) == 0
+    assert m.seq0 == 40 and len(m) == 6
+    for i, s in enumerate(m.samples()):
+        assert isinstance(s, wire.Sample)
+        assert s.seq == 40 + i and s.t == (40 + i) * 1e-3
+        assert s.q.tobytes() == rows[i][0].tobytes() and s.qd.tobytes() == rows[i][1].tobytes()
+    b.add(7, 0.007, rows[0][0], rows[0][1])  # one row travels as a plain sample
+    one = wire.decode_uplink(b.encode(), run=RUN, token=TOK, n=N, src="slave")
+    assert isinstance(one, wire.Sample) and one.seq == 7
+    b.add(9, 0.009, rows[0][0], rows[0][1])
+    with pytest.raises(ValueError):  # rows of a batch are consecutive
+        b.add(11, 0.011, rows[0][0], rows[0][1])
+
+
+def test_deliver_columns_agree_with_deliver_objects() -> None:
+    """The receiver's column fast path keeps every row, value and reject of decode_deliver."""
+    cases = [(_delivers(), None), (_delivers(bad_row=2), None),
+             (_delivers(t0=5.0), 5.0015)]  # rows 2.. are in the future at now = 5.0015 s
+    for buf, now in cases:
+        objs = wire.decode_deliver(buf, run=RUN, token=TOK, n=N, src="master", now_s=now,
+                                   future_tolerance_s=0.0)
+        cols = wire.decode_deliver_columns(buf, run=RUN, token=TOK, n=N, src="master",
+                                           now_s=now, future_tolerance_s=0.0)
+        assert isinstance(objs, wire.Deliver) and isinstance(cols, wire.DeliverColumns)
+        assert cols.horizon == objs.horizon and len(cols) == len(objs.items)
+        for i, it in enumerate(objs.items):
+            assert cols.release_tick is not None
+            assert (cols.release_tick[i], cols.delay_s[i]) == (it.release_tick, it.delay_s)
+            if isinstance(it.sample, wire.Reject):
+                assert not cols.ok[i] and cols.reason[i] == it.sample.reason
+            else:
+                assert cols.ok[i] and cols.reason[i] is None
+                assert (cols.seq[i], cols.t[i]) == (it.sample.seq, it.sample.t)
+                assert cols.q[i].tobytes() == it.sample.q.tobytes()
+                assert cols.qd[i].tobytes() == it.sample.qd.tobytes()
+    assert cols.reason.count("future_time") == 3  # type: ignore[union-attr]
+    assert wire.decode_deliver_columns(_delivers(bad_row=2), run=RUN, token=TOK, n=N,
+                                       src="master").reason[2] == "non_finite"  # type: ignore[union-attr]
+
+
+def test_deliver_columns_reject_what_decode_deliver_rejects() -> None:
+    good = msgpack.unpackb(_delivers(), raw=False)
+    bad: list[dict[str, Any]] = []
+    for key, value in [("seq", [1, 2]), ("t", "x"), ("delay_s", [-1.0] * 5),
+                       ("release_tick", [1]), ("q", b"\x00" * 7), ("horizon", -5),
+                       ("src", "ghost"), ("extra", 1)]:
+        m = dict(good)
+        m[key] = value
+        bad.append(m)
+    for m in bad:
+        buf = msgpack.packb(m, use_bin_type=True)
+        a = wire.decode_deliver(buf, run=RUN, token=TOK, n=N, src="master")
+        b = wire.decode_deliver_columns(buf, run=RUN, token=TOK, n=N, src="master")
+        assert isinstance(a, wire.Reject) and isinstance(b, wire.Reject), m
+        assert a.reason == b.reason
+    single = wire.encode_deliver(run=RUN, token=TOK, samples=[], horizon=3)
+    assert isinstance(wire.decode_deliver_columns(single, run=RUN, token=TOK, n=N), wire.Deliver)
