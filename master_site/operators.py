@@ -35,7 +35,9 @@ from teleop.theory.gains import Vec
 
 def clip_norm(tau: Vec, bound: float) -> Vec:
     """Scale ``tau`` down to norm ``bound`` (direction kept)."""
-    nrm = float(np.linalg.norm(tau))
+    # sqrt(tau . tau) is what np.linalg.norm computes for a vector, without its ~1.5 us of
+    # dispatch per tick
+    nrm = math.sqrt(float(tau.dot(tau)))
     if nrm > bound:
         return tau * (bound / nrm)
     return tau
@@ -113,6 +115,7 @@ class Impedance(Operator):
     def __init__(self, cfg: OperatorConfig, robot: Robot, q0: Vec) -> None:
         super().__init__(cfg, robot, q0)
         w = 3 if self.cart else self.n
+        self.K, self.B = cfg.stiffness, cfg.damping  # read once: the config is a model
         self.amp = self._vec(cfg.amplitude_rad, w, "amplitude_rad")
         self.ref: Callable[[float], Vec]
         base = self.x0 if self.cart else q0
@@ -131,7 +134,7 @@ class Impedance(Operator):
             self.ref = lambda t: np.array([np.interp(t, tt, vals[:, j]) for j in range(w)])
 
     def raw(self, t: float, q: Vec, qd: Vec) -> Vec:
-        K, B = self.cfg.stiffness, self.cfg.damping
+        K, B = self.K, self.B
         if self.cart:
             J = self.robot.jacobian(q)[:3]
             x = self.robot.ee_position()

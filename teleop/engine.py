@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from teleop.control.base import Observation, Remote, make_controller
+from teleop.control.base import Didi, Observation, Remote, make_controller
+from teleop.control.proxy import ProxyState
 from teleop.plan import Plan
 from teleop.robot import Robot
 from teleop.telemetry import TraceBuffer
@@ -42,7 +43,7 @@ class NoAgent:
         return self.z, self.z
 
 
-@dataclass
+@dataclass(slots=True)
 class Held:
     """The remote sample in use and its send time."""
 
@@ -85,12 +86,21 @@ class ReleaseBuffer:
         if not p:
             return self.held
         if self._sorted:
+            if p[0][0] > k:
+                return self.held
+            if len(p) == 1 or p[1][0] > k:  # the usual case: one sample due, `_use` inlined
+                item = p.pop(0)
+                if item[1] > self.held.seq:
+                    self.held = Held(item[1], item[2], item[3])
+                    self.used += 1
+                else:
+                    self.discarded += 1
+                return self.held
             j = 0
             while j < len(p) and p[j][0] <= k:
                 self._use(p[j])
                 j += 1
-            if j:
-                del p[:j]
+            del p[:j]
             return self.held
         # any order: every due item in arrival order, the others kept in order
         keep = []
@@ -114,6 +124,12 @@ class SiteEngine:
         self.substeps = sc.run.physics_substeps
         self.ctrl = make_controller(plan.gains, site, plan.constants[site].c, self.dt)
         self.q0 = plan.q0[site]
+        # The proxy controller (didi, what every shipped scenario runs) has a kernel on lists
+        # of floats: its tick (`_tick_lists`) computes elementwise on Python floats, which for
+        # n = 2..7 costs a fraction of the numpy calls on tiny arrays, and takes only the dot
+        # products from numpy (their summation order is numpy's). Same operations in the same
+        # order on the same doubles: the trajectory is bit-identical to the generic tick's.
+        self._didi = self.ctrl if isinstance(self.ctrl, Didi) else None
         self.state = self.ctrl.initial_state(self.q0)
         robot.reset(self.q0)
         self.gravity_on = True
@@ -134,6 +150,35 @@ class SiteEngine:
         self._vbar2 = self.vbar * self.vbar
         self._age_limit = self.dbar_remote * (1 + 1e-9) + 1e-12
         self.hold_damping = sc.run.hold_damping_nms
+        # the same constants as lists, for `_tick_lists`
+        self._lower_tol_l: list[float] = self._lower_tol.tolist()
+        self._upper_tol_l: list[float] = self._upper_tol.tolist()
+        self._lim_l: list[float] | None = None
+        self._nlim_l: list[float] = []
+        if self.tau_lim is not None:
+            self._lim_l = self.tau_lim.tolist()
+            self._nlim_l = (-self.tau_lim).tolist()
+        # remote.q as a list, cached by the identity of the sample in use (held for many ticks)
+        self._rq_of: Remote | None = None
+        self._rq_l: list[float] = []
+
+    @property
+    def state(self) -> Any:
+        """The controller's state (a ``ProxyState`` for didi)."""
+        if self._didi is not None:
+            return ProxyState(self._qh_a, self._qhd_a)
+        return self._state
+
+    @state.setter
+    def state(self, st: Any) -> None:
+        if self._didi is not None:
+            # the list kernel's state: the proxy as lists, and as the arrays it sends
+            self._qh_a = np.array(st.qh, dtype=np.float64)
+            self._qhd_a = np.array(st.qhd, dtype=np.float64)
+            self._qh_l: list[float] = self._qh_a.tolist()
+            self._qhd_l: list[float] = self._qhd_a.tolist()
+        else:
+            self._state = st
 
     def decoupled_remote(self, last: Held) -> Held:
         """The remote input of a safe hold: this site's own proxy (or robot) position, at rest,
@@ -157,6 +202,8 @@ class SiteEngine:
         with pure damping ``-hold_damping q'`` as ``c tau + (1 - c) tau_hold``; the site ramps
         ``c`` back to 1 on recovery so that re-coupling makes no torque jump. ``held`` is then
         the site's own proxy (decoupled from the remote one), see ``decoupled_remote``."""
+        if self._didi is not None:
+            return self._tick_lists(k, held, period_s, overrun, hold, t_now_s, coupling)
         t = k * self.dt
         rb = self.robot
         q, qd = rb.state()
@@ -196,4 +243,84 @@ class SiteEngine:
             k, (q, qd, out.q, out.qd, tau, ext, cmd, held.remote.q), rb.mass_matrix(q),
             (age, self.v2.push(out.qd), sat, speed_over, jl, math.sqrt(ext.dot(ext)), overrun,
              period_s, hold))
+        return out
+
+    def _tick_lists(self, k: int, held: Held, period_s: float, overrun: bool, hold: bool,
+                    t_now_s: float | None, coupling: float) -> Remote:
+        """``tick`` for the proxy controller, on lists of floats: the same operations as the
+        generic tick, in the same order, and the same PyBullet calls in the same order (state,
+        the agent's, gravity, torque and step, mass matrix)."""
+        assert self._didi is not None
+        t = k * self.dt
+        rb = self.robot
+        q, qd = rb.state_lists()
+        q_a = np.array(q)
+        qd_a = np.array(qd)
+        # every dot product from numpy, on arrays, as the generic tick computes it
+        qd2 = float(qd_a.dot(qd_a))
+        qh, qhd = self._qh_l, self._qhd_l
+        out = Remote(self._qh_a, self._qhd_a)
+        remote = held.remote
+        if remote is not self._rq_of:
+            self._rq_of = remote
+            self._rq_l = np.asarray(remote.q, dtype=np.float64).tolist()
+        rq = self._rq_l
+        tau, nqh, nqhd = self._didi.step_lists(qh, qhd, q, qd, qd2, rq)
+        if coupling < 1.0:
+            c_hold = (1.0 - coupling) * self.hold_damping
+            tau = [coupling * x - c_hold * v for x, v in zip(tau, qd, strict=True)]
+        applied, measured = self.agent.torque(t, q_a, qd_a)
+        g = rb.gravity_list(q)
+        gs = self._g_scale
+        m_a = np.asarray(measured, dtype=np.float64)
+        m_l: list[float] = m_a.tolist()
+        a_l = m_l if applied is measured else np.asarray(applied, dtype=np.float64).tolist()
+        cmd: list[float] = []
+        total: list[float] = []  # one loop for cmd and total: a comprehension each costs more
+        sat = False
+        if self._lim_l is None:
+            for x, y, a in zip(tau, g, a_l, strict=True):
+                c = x + gs * y
+                cmd.append(c)
+                total.append(c + a)
+        else:
+            for x, y, a, lo, hi in zip(tau, g, a_l, self._nlim_l, self._lim_l, strict=True):
+                c = x + gs * y
+                # np.clip(c, lo, hi); a NaN passes through and counts as saturated (NaN != NaN),
+                # as in the generic tick
+                cc = lo if c < lo else hi if c > hi else c
+                if cc != c:
+                    sat = True
+                cmd.append(cc)
+                total.append(cc + a)
+        for _ in range(self.substeps):
+            rb.apply_torque_list(total)
+            rb.step()
+        # external torque in the bound checks: the agent's plus the gravity-compensation error
+        if self.grav_err:
+            ge = self.grav_err
+            ext_l = [m + ge * y for m, y in zip(m_l, g, strict=True)]
+            ext_a = np.array(ext_l)
+        else:
+            ext_l, ext_a = m_l, m_a
+        age = (t if t_now_s is None else t_now_s) - held.t_send_s
+        speed_over = qd2 > self._vbar2
+        jl = False
+        for x, lo, hi in zip(q, self._lower_tol_l, self._upper_tol_l, strict=True):
+            if x < lo or x > hi:
+                jl = True
+                break
+        age_over = age + self.dt > self._age_limit
+        counts = self.counts
+        counts["saturated"] += sat
+        counts["speed_over"] += speed_over
+        counts["joint_limit"] += jl
+        counts["age_over_dbar"] += age_over
+        M = rb.mass_matrix_flat(q)
+        self.buf.put_row_values(
+            k, [*q, *qd, *qh, *qhd, *tau, *ext_l, *cmd, *rq, *M],
+            (age, self.v2.push(out.qd), sat, speed_over, jl, math.sqrt(ext_a.dot(ext_a)),
+             overrun, period_s, hold))
+        self._qh_l, self._qhd_l = nqh, nqhd
+        self._qh_a, self._qhd_a = np.array(nqh), np.array(nqhd)
         return out

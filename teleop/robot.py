@@ -17,6 +17,7 @@ Every PyBullet call gets plain lists (numpy arrays can segfault the process) and
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import pathlib
@@ -188,6 +189,9 @@ class Robot:
         self._full_template[self._lock_in_full] = locked_pos
         self._zeros_full = [0.0] * self._ndof
         self._ix = np.ix_(self._ctrl_in_full, self._ctrl_in_full)
+        # the same index maps as lists, for the list paths of the per-tick engine
+        self._ctrl_pos: list[int] = self._ctrl_in_full.tolist()
+        self._full_template_l: list[float] = self._full_template.tolist()
 
         self._lower = np.array(lower)
         self._upper = np.array(upper)
@@ -295,18 +299,30 @@ class Robot:
 
     def state(self) -> tuple[FloatArray, FloatArray]:
         """`(q, qd)` of the controlled joints, float64."""
+        q, qd = self.state_lists()
+        return np.array(q, dtype=np.float64), np.array(qd, dtype=np.float64)
+
+    def state_lists(self) -> tuple[list[float], list[float]]:
+        """`state()` as lists of floats (the per-tick engine computes on floats)."""
         states = p.getJointStates(self._body, self._controlled, physicsClientId=self._cid)
-        q = np.array([s[0] for s in states], dtype=np.float64)
-        qd = np.array([s[1] for s in states], dtype=np.float64)
-        return q, qd
+        return [s[0] for s in states], [s[1] for s in states]
 
     # -- dynamics -------------------------------------------------------------------------------
     def mass_matrix(self, q: npt.ArrayLike) -> FloatArray:
         """`M(q)` (n x n) of the controlled joints, locked joints at their lock positions."""
         M = p.calculateMassMatrix(self._body, self._full(q), physicsClientId=self._cid)
+        # np.fromiter over the flattened rows: np.array on a tuple of tuples is ~3x slower
+        nf = self._ndof
+        full = np.fromiter(itertools.chain.from_iterable(M), np.float64, nf * nf).reshape(nf, nf)
+        return full[self._ix] if self._padded else full
+
+    def mass_matrix_flat(self, q: list[float]) -> list[float]:
+        """`mass_matrix(q)` row-major as a list, from `q` as a list (the engine's path)."""
+        M = p.calculateMassMatrix(self._body, self._full_l(q), physicsClientId=self._cid)
         if self._padded:
-            return np.array(M, dtype=np.float64)[self._ix]
-        return np.array(M, dtype=np.float64)
+            cp = self._ctrl_pos
+            return [M[a][b] for a in cp for b in cp]
+        return list(itertools.chain.from_iterable(M))
 
     def inverse_dynamics(
         self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike
@@ -325,6 +341,16 @@ class Robot:
             physicsClientId=self._cid,
         )
         return self._ctrl(tau)
+
+    def gravity_list(self, q: list[float]) -> list[float]:
+        """`gravity(q)` with `q` and the result as lists (the engine's path)."""
+        tau = p.calculateInverseDynamics(
+            self._body, self._full_l(q), self._zeros_full, self._zeros_full,
+            physicsClientId=self._cid,
+        )
+        if self._padded:
+            return [tau[j] for j in self._ctrl_pos]
+        return list(tau)
 
     def coriolis(self, q: npt.ArrayLike, qd: npt.ArrayLike) -> FloatArray:
         """`C(q, qd) qd = ID(q, qd, 0) - g(q)`."""
@@ -388,6 +414,12 @@ class Robot:
             self._body, self._controlled, p.TORQUE_CONTROL, forces=t, physicsClientId=self._cid
         )
 
+    def apply_torque_list(self, tau: list[float]) -> None:
+        """`apply_torque` for a list of exactly `n` floats (the engine's path: no conversion)."""
+        p.setJointMotorControlArray(
+            self._body, self._controlled, p.TORQUE_CONTROL, forces=tau, physicsClientId=self._cid
+        )
+
     def step(self) -> None:
         """Advance the simulation by `time_step_s` (semi-implicit Euler)."""
         p.stepSimulation(physicsClientId=self._cid)
@@ -430,6 +462,15 @@ class Robot:
         full = self._full_template.copy()
         full[self._ctrl_in_full] = q
         return full.tolist()
+
+    def _full_l(self, q: list[float]) -> list[float]:
+        """`_full` for a list of `n` floats (no checks: the engine's own state)."""
+        if not self._padded:
+            return q
+        full = self._full_template_l.copy()
+        for i, j in enumerate(self._ctrl_pos):
+            full[j] = q[i]
+        return full
 
     def _full_vel(self, qd: Any) -> list[float]:
         """Controlled joint velocities / accelerations -> all DOFs (locked ones at 0)."""

@@ -7,6 +7,7 @@ column batches; whoever makes the summary or the recording joins master and slav
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,14 +86,25 @@ class TraceBuffer:
         self.site, self.n, self.capacity = site, n, capacity
         self.tick = np.zeros(capacity, dtype=np.int64)
         nv = len(VEC_FIELDS) * n
-        self._vec = np.zeros((capacity, nv + n * n))
-        self._scal = np.zeros((capacity, len(SCALAR_FIELDS)))
+        # the blocks get at least one row, so that the memoryviews below exist (a view with a
+        # zero-length axis cannot be cast); the columns are views of the first `capacity` rows
+        vec_block = np.zeros((max(capacity, 1), nv + n * n))
+        scal_block = np.zeros((max(capacity, 1), len(SCALAR_FIELDS)))
+        self._vec = vec_block[:capacity]
+        self._scal = scal_block[:capacity]
         self.cols: dict[str, Arr] = {k: self._vec[:, j * n:(j + 1) * n]
                                      for j, k in enumerate(VEC_FIELDS)}
         self.cols["M"] = self._vec[:, nv:].reshape(capacity, n, n)  # a view, not a copy
         for j, k in enumerate(SCALAR_FIELDS):
             self.cols[k] = self._scal[:, j]
         self.i = 0
+        # `put_row_values` packs a row of Python floats straight into the blocks' memory: one
+        # C call, ~3x faster than numpy's per-element conversion of a list (native doubles,
+        # so the bytes are the floats' own)
+        self._vec_mem = vec_block.data.cast("B")
+        self._scal_mem = scal_block.data.cast("B")
+        self._vec_row = struct.Struct(f"{nv + n * n}d")
+        self._scal_row = struct.Struct(f"{len(SCALAR_FIELDS)}d")
 
     @property
     def full(self) -> bool:
@@ -111,6 +123,14 @@ class TraceBuffer:
         i = self.row(tick)
         np.concatenate((*vecs, M.reshape(-1)), out=self._vec[i])
         self._scal[i] = scalars
+        return i
+
+    def put_row_values(self, tick: int, values: list[float], scalars: tuple[float, ...]) -> int:
+        """``put_row`` from one flat list: the ``VEC_FIELDS`` in order, then M row-major (the
+        engine computes on floats: one list into the row costs less than eight arrays)."""
+        i = self.row(tick)
+        self._vec_row.pack_into(self._vec_mem, i * self._vec_row.size, *values)
+        self._scal_row.pack_into(self._scal_mem, i * self._scal_row.size, *scalars)
         return i
 
     def flush(self) -> SiteTrace | None:

@@ -60,6 +60,10 @@ class Didi:
         self.P, self.D, self.K0 = sg.P, sg.D, sg.K0
         self.proxy = Proxy(M_hat=sg.M_hat, K_hat=sg.K_hat, D_hat=g.D_hat, P=sg.P,
                            P_hat=g.P_hat, sigma_hat=g.sigma_hat, dt_s=dt_s)
+        # per-joint (K0, P, D) as Python floats for `step_lists`
+        self._gains_l = list(zip(np.asarray(sg.K0, float).tolist(),
+                                 np.asarray(sg.P, float).tolist(),
+                                 np.asarray(sg.D, float).tolist(), strict=True))
 
     def initial_state(self, q0: Vec) -> ProxyState:
         # default start: the proxy on its robot, at rest
@@ -77,6 +81,30 @@ class Didi:
         tau = -K * s - self.P * e - self.D * qd  # eq. 34
         # only the received proxy *position* enters (eq. 28)
         return tau, self.proxy.step(state, q, remote.q)
+
+    def step_lists(self, qh: list[float], qhd: list[float], q: list[float], qd: list[float],
+                   qd2: float, qh_remote: list[float]
+                   ) -> tuple[list[float], list[float], list[float]]:
+        """``step`` on lists of floats, for a site's tick: ``(tau, qh+, qhd+)``.
+
+        The same operations in the same order on the same doubles, so bit-identical to
+        ``step``. ``qd2 = float(qd.dot(qd))`` comes from the caller: a numpy dot may sum in
+        another order (or fuse) than a Python loop, so the caller takes it from numpy as
+        ``step`` does."""
+        sig = self.sigma
+        kd = self._sigma_c * qd2
+        tau: list[float] = []
+        nqh: list[float] = []
+        nqhd: list[float] = []
+        # one loop for the law and the proxy (Proxy.step_lists, inlined): a third of the cost
+        # of three comprehensions at n = 2..7
+        for (k0, p, d), (a0, a1, a2, a3, b0, b1, b2, b3), x, v, h, hd, r in zip(
+                self._gains_l, self.proxy.rows, q, qd, qh, qhd, qh_remote, strict=True):
+            e = x - h
+            tau.append(-(k0 + kd) * (v + sig * e) - p * e - d * v)  # eq. 32, 34
+            nqh.append(a0 * h + a1 * hd + a2 * x + a3 * r)  # eq. 28, exact ZOH
+            nqhd.append(b0 * h + b1 * hd + b2 * x + b3 * r)
+        return tau, nqh, nqhd
 
 
 class DidiDirect:

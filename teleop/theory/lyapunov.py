@@ -42,19 +42,43 @@ def v2_series(qhd: Arr, Q: Arr, weights: Arr) -> Arr:
 
 
 class V2Accumulator:
-    """The same V2_i, one tick at a time, for a site's own telemetry."""
+    """The same V2_i, one tick at a time, for a site's own telemetry.
+
+    The window of the last ``L`` values is kept twice in a ring of length ``2 L`` (each value
+    written at ``h`` and ``h + L``), so the window oldest-first is always the contiguous slice
+    ``[h + 1, h + 1 + L)``: no shift per tick, and ``window @ w`` is the same dot product on the
+    same values in the same order as with a shifted buffer.
+    """
 
     def __init__(self, Q: Arr, dbar_s: float, gamma: float, dt_s: float) -> None:
         self.Q = Q
         self.w = v2_weights(dbar_s, gamma, dt_s)[::-1].copy()  # oldest first
-        self.buf = np.zeros(len(self.w))
+        self._L = len(self.w)
+        self._ring = np.zeros(2 * self._L)
+        self._h = 0
+        # the window views, made once: _win[h] is the window after a push at h
+        self._win = [self._ring[h + 1:h + 1 + self._L] for h in range(self._L)]
+
+    @property
+    def buf(self) -> Arr:
+        """The window, oldest first (a copy)."""
+        if self._L == 0:
+            return np.zeros(0)
+        return self._win[(self._h - 1) % self._L].copy()
 
     def push(self, qhd: Arr) -> float:
-        if len(self.w) == 0:
+        L = self._L
+        if L == 0:
             return 0.0
-        self.buf[:-1] = self.buf[1:]
-        self.buf[-1] = float(qhd @ (self.Q * qhd))
-        return float(self.buf @ self.w)
+        h = self._h
+        # .dot, not @: the same ddot on 1-D arrays (checked bit for bit), without matmul's
+        # ufunc dispatch (~0.4 us each)
+        x = float(qhd.dot(self.Q * qhd))
+        ring = self._ring
+        ring[h] = x
+        ring[h + L] = x
+        self._h = h + 1 if h + 1 < L else 0
+        return float(self._win[h].dot(self.w))
 
 
 def _quad(x: Arr, M: Arr) -> Arr:
