@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import minimize
 
 FloatArray = npt.NDArray[np.float64]
 MassMatrixFn = Callable[[FloatArray], FloatArray]
@@ -285,6 +284,10 @@ def estimate_constants(
 
     def neg_c(v: FloatArray) -> tuple[float, FloatArray]:
         return _neg_c_and_grad(mass_matrix, v, n)
+
+    # imported here: only a cache miss optimises, and scipy.optimize is ~0.2 s of every site's
+    # start-up (the site processes load the constants from the cache)
+    from scipy.optimize import minimize
 
     opts = {"maxiter": 200, "ftol": 1e-15, "gtol": 1e-12}
     for i in _worst(eig_min, refine, largest=False):
