@@ -9,6 +9,9 @@ $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[test]'
+	@# bytecode once: with PYTHONDONTWRITEBYTECODE set, every process would compile the sources
+	@# again at each start (~0.1 s of each of the three processes)
+	$(BIN)/python -m compileall -q teleop master_site slave_site netem dashboards > /dev/null
 	touch $@
 
 demo: $(BIN)/.installed
