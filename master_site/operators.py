@@ -140,7 +140,9 @@ class Impedance(Operator):
             x = self.robot.ee_position()
             F = K * (self.ref(t) - x) - B * (J @ qd)
             return np.asarray(J.T @ F, float)
-        return np.asarray(K * (self.ref(t) - q) - B * qd, float)
+        # array * scalar, not scalar * array: the same products (IEEE multiplication
+        # commutes), without float.__mul__ failing first and falling back to the array's
+        return (self.ref(t) - q) * K - qd * B
 
 
 class Force(Operator):

@@ -317,10 +317,12 @@ class SiteEngine:
         counts["joint_limit"] += jl
         counts["age_over_dbar"] += age_over
         M = rb.mass_matrix_flat(q)
+        v2 = self.v2.push(out.qd)
+        ext_norm = math.sqrt(ext_a.dot(ext_a))
+        # one row, laid out as in the generic tick
+        row = [*q, *qd, *qh, *qhd, *tau, *ext_l, *cmd, *rq, *M]
         self.buf.put_row_values(
-            k, [*q, *qd, *qh, *qhd, *tau, *ext_l, *cmd, *rq, *M],
-            (age, self.v2.push(out.qd), sat, speed_over, jl, math.sqrt(ext_a.dot(ext_a)),
-             overrun, period_s, hold))
+            k, row, (age, v2, sat, speed_over, jl, ext_norm, overrun, period_s, hold))
         self._qh_l, self._qhd_l = nqh, nqhd
         self._qh_a, self._qhd_a = np.array(nqh), np.array(nqhd)
         return out
