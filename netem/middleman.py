@@ -52,6 +52,7 @@ from teleop import link, wire
 from teleop.clock import AdaptiveSpin
 from teleop.errors import ConfigError, PeerLost
 from teleop.netconfig import DIRECTIONS, ChannelSpec, Direction
+from teleop.timeline import Timeline, timeline
 
 log = logging.getLogger("netem")
 
@@ -363,15 +364,21 @@ class _Dir:
         # or scheduled): no queue and no wakeup of the main thread per message. Before the run
         # starts they are held, and handled in arrival order once it has (`begin`).
         self._on_sample = on_sample
+        self.timeline: Timeline | None = None  # set by the middleman when benchmarking
         self._lock = threading.Lock()
         self._started = False
         self._early: list[bytes] = []
         self.listener = link.Listener(session, keys.tx(direction), self._handle)
 
     def _handle(self, buf: bytes) -> None:
+        tl = self.timeline
+        if tl is not None:
+            tl.record("in", self.direction)
         with self._lock:
             if self._started:
                 self._on_sample(self, buf)
+                if tl is not None:
+                    tl.record("out", self.direction)
             else:
                 self._early.append(buf)
 
@@ -532,6 +539,10 @@ class _Middleman:
                     on_sample=self._on_sample,
                 )
             )
+        self.timeline = timeline("netem")  # bench/lockstep_timeline.py (off by default)
+        if self.timeline.enabled:
+            for dd in self.dirs.values():
+                dd.timeline = self.timeline
         self.token_alive = self._own(link.Token(session, keys.alive("netem")))
         self.release: ReleaseThread | None = None
         if not lockstep:
@@ -867,6 +878,7 @@ class _Middleman:
     def _finish(self) -> None:
         for d in self.dirs.values():
             d.stop_receiving()
+        self.timeline.write()
         cpu_s = time.process_time() - self._cpu0
         pending: dict[Direction, int] = {d: 0 for d in DIRECTIONS}
         if self.release is not None:

@@ -38,6 +38,7 @@ from teleop.plan import Plan
 from teleop.robot import Robot
 from teleop.telemetry import encode_tele
 from teleop.theory.gains import Site, other
+from teleop.timeline import timeline
 
 TELE_BATCH = 100  # ticks per telemetry batch
 START_TIMEOUT_S = 60.0  # waiting for the middleman's start
@@ -187,9 +188,12 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     batcher = wire.SampleBatcher(run=run, token=tok, src=role, n=n) if lockstep else None
     batch_ticks = max(1, start.min_ticks.get(_direction_out(role), 1))
     guard = SafeHold(plan, opts, eng, watch, peer_keys)
+    tl = timeline(role)  # lockstep critical path, for bench/lockstep_timeline.py (off by default)
 
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
         nonlocal horizon
+        if lockstep and tl.enabled:
+            tl.record("take", "", len(msgs))
         for raw in msgs:
             d = wire.decode_deliver_columns(raw, run=run, token=tok, n=n, src=src, now_s=now_s)
             if isinstance(d, wire.Reject):
@@ -228,7 +232,10 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             t_now = None
             if lockstep:
                 if horizon < k and batcher is not None and len(batcher):
+                    tl.record("flush", "", k)
                     tx.put(batcher.encode())
+                if horizon < k:
+                    tl.record("wait", "", k)
                 last = time.monotonic()
                 t_wait0 = time.perf_counter()
                 while horizon < k:
@@ -267,6 +274,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             if batcher is not None:
                 batcher.add(k, k * dt, out.q, out.qd)
                 if len(batcher) >= batch_ticks:
+                    tl.record("flush", "", k)
                     tx.put(batcher.encode())
             else:
                 tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
@@ -305,6 +313,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "hold_ticks": guard.ticks,
         }
         tele.put(encode_tele(run=run, token=tok, site=role, final=final))
+        tl.write()
     if status == 0:
         log(opts, f"done: {k} ticks in {time.monotonic() - wall0:.2f} s")
     return status
