@@ -96,8 +96,8 @@ class Didi:
         tau: list[float] = []
         nqh: list[float] = []
         nqhd: list[float] = []
-        # one loop for the law and the proxy (Proxy.step_lists, inlined): a third of the cost
-        # of three comprehensions at n = 2..7
+        # one loop for the law and the proxy's step (`Proxy.step` per joint, its terms summed
+        # in the same order): a third of the cost of three comprehensions at n = 2..7
         for (k0, p, d), (a0, a1, a2, a3, b0, b1, b2, b3), x, v, h, hd, r in zip(
                 self._gains_l, self.proxy.rows, q, qd, qh, qhd, qh_remote, strict=True):
             e = x - h

@@ -55,25 +55,13 @@ class Proxy:
         self._c1 = np.stack([self.Ad[:, 0, 1], self.Ad[:, 1, 1]])
         self._c2 = np.stack([self.Bd[:, 0, 0], self.Bd[:, 1, 0]])
         self._c3 = np.stack([self.Bd[:, 0, 1], self.Bd[:, 1, 1]])
-        # The same coefficients as Python floats, per joint: (qh+ row, qhd+ row), each the
-        # coefficients of (qh, qhd, q, qh_remote); for `step_lists` (and the fused loop of
-        # `Didi.step_lists`): for n = 2..7 a loop over floats costs less than numpy calls.
+        # The same coefficients as Python floats, per joint: the qh+ row then the qhd+ row,
+        # each the coefficients of (qh, qhd, q, qh_remote), for the loop over floats of
+        # `Didi.step_lists` (for n = 2..7 it costs less than seven numpy calls on (2, n)).
         c = [m.tolist() for m in (self._c0, self._c1, self._c2, self._c3)]
         self.rows: list[tuple[float, float, float, float, float, float, float, float]] = [
             (c[0][0][k], c[1][0][k], c[2][0][k], c[3][0][k],
              c[0][1][k], c[1][1][k], c[2][1][k], c[3][1][k]) for k in range(n)]
-
-    def step_lists(self, qh: list[float], qhd: list[float], q: list[float],
-                   qh_remote: list[float]) -> tuple[list[float], list[float]]:
-        """``step`` on lists of floats: the same products summed in the same order, so the
-        result is bit-identical to ``step``'s (IEEE double either way)."""
-        nqh: list[float] = []
-        nqhd: list[float] = []
-        for (a0, a1, a2, a3, b0, b1, b2, b3), x, v, y, r in zip(self.rows, qh, qhd, q,
-                                                                qh_remote, strict=True):
-            nqh.append(a0 * x + a1 * v + a2 * y + a3 * r)
-            nqhd.append(b0 * x + b1 * v + b2 * y + b3 * r)
-        return nqh, nqhd
 
     def step(self, x: ProxyState, q: Vec, qh_remote: Vec) -> ProxyState:
         """Advance one period with q_i and qh_jd held."""

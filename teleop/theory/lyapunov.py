@@ -46,7 +46,7 @@ class V2Accumulator:
 
     The window of the last ``L`` values is kept twice in a ring of length ``2 L`` (each value
     written at ``h`` and ``h + L``), so the window oldest-first is always the contiguous slice
-    ``[h + 1, h + 1 + L)``: no shift per tick, and ``window @ w`` is the same dot product on the
+    ``[h + 1, h + 1 + L)``: no shift per tick, and ``window . w`` is the same dot product on the
     same values in the same order as with a shifted buffer.
     """
 
@@ -71,8 +71,9 @@ class V2Accumulator:
         if L == 0:
             return 0.0
         h = self._h
-        # .dot, not @: the same ddot on 1-D arrays (checked bit for bit), without matmul's
-        # ufunc dispatch (~0.4 us each)
+        # .dot, not @: for 1-D float64 arrays matmul ends in the same BLAS dot (checked bit for
+        # bit on 20000 random vectors, lengths 1-260, offset views too), without its ~0.4 us
+        # of ufunc dispatch
         x = float(qhd.dot(self.Q * qhd))
         ring = self._ring
         ring[h] = x
