@@ -136,3 +136,21 @@ def test_didi_torque_eq34():
     K = sg.K0 + g.sigma * 1.5 * float(qd @ qd)
     s = qd + g.sigma * (q - qh)
     np.testing.assert_allclose(tau, -K * s - sg.P * (q - qh) - sg.D * qd, rtol=1e-14)
+
+
+def test_didi_list_kernel_is_bit_identical_to_step():
+    """The site's hot path (`Didi.step_lists`, plain floats) computes exactly what `step` does:
+    the same torque and the same next proxy state, to the last bit, on random inputs."""
+    g = gains("didi")
+    rng = np.random.default_rng(11)
+    for site in ("master", "slave"):
+        ctrl = make_controller(g, site, c=1.3, dt_s=1e-3)
+        for _ in range(2000):
+            qh, qhd, q, qd, rq = (rng.normal(scale=s, size=N) for s in (1, 3, 1, 3, 1))
+            st = ProxyState(qh, qhd)
+            tau, nxt = ctrl.step(st, Observation(q, qd), Remote(rq, rng.normal(size=N)))
+            t2, qh2, qhd2 = ctrl.step_lists(qh.tolist(), qhd.tolist(), q.tolist(), qd.tolist(),
+                                            float(qd.dot(qd)), rq.tolist())
+            assert np.asarray(t2).tobytes() == np.asarray(tau, float).tobytes()
+            assert np.asarray(qh2).tobytes() == nxt.qh.tobytes()
+            assert np.asarray(qhd2).tobytes() == nxt.qhd.tobytes()
