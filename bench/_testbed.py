@@ -170,6 +170,7 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
                 threads: dict[str, dict[str, float]] = {}
                 threads0: dict[str, dict[str, float]] = {}
                 t_started = None
+                next_threads = 0.0
                 deadline = time.monotonic() + timeout_s
                 while True:
                     col.progress()
@@ -177,12 +178,18 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
                         t_started = time.monotonic()
                         cpu0 = {n: _cpu_s(p) or 0.0 for n, p in pids.items()}
                         threads0 = {n: _threads_cpu_s(p) for n, p in pids.items()}
+                    # per-thread CPU every 0.25 s only: reading ~15 /proc files per process
+                    # every 10 ms costs a few % of a core, which the measured run shares
+                    sample_threads = time.monotonic() >= next_threads
+                    if sample_threads:
+                        next_threads = time.monotonic() + 0.25
                     for n, p in pids.items():
                         c = _cpu_s(p)
                         if c is not None:
-                            acc = threads.setdefault(n, {})
-                            for tn, v in _threads_cpu_s(p).items():  # threads end before exit
-                                acc[tn] = max(acc.get(tn, 0.0), v)
+                            if sample_threads or len(col.finals) == 2:
+                                acc = threads.setdefault(n, {})
+                                for tn, v in _threads_cpu_s(p).items():  # end before exit
+                                    acc[tn] = max(acc.get(tn, 0.0), v)
                             if len(col.finals) < 2 or n not in cpu_last:
                                 cpu_last[n] = c
                     bad = [c for c in children if c.poll() not in (None, 0)]

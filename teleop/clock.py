@@ -18,7 +18,10 @@ callback may be queueing the sample this tick should use. (The spin does not yie
 from __future__ import annotations
 
 import ctypes
+import os
 import time
+
+from teleop.errors import ConfigError
 
 SPIN_S = 0.0002  # spin at most the last 200 us before a deadline
 SPIN_MIN_S = 30e-6  # ... and at least this long
@@ -104,3 +107,24 @@ class Pacer:
         late = time.monotonic_ns() > self.deadline_ns(k + 1)
         self.overruns += late
         return late
+
+
+# Lockstep: a site that must wait for the other's batch first polls its mailbox, yielding the
+# CPU (sched_yield) between polls, for up to this long, and only then blocks. A blocked site's
+# vCPU halts, and waking it for the next delivery costs more latency than the whole round trip
+# (bench/README.md: ~+25 % real-time factor on the 2-core VM). It only spins while it has nothing
+# else to do and gives way to any runnable thread; 0 turns it off.
+LOCKSTEP_SPIN_ENV = "TELEOP_LOCKSTEP_SPIN_S"
+LOCKSTEP_SPIN_S = 0.005
+
+
+def lockstep_spin_s() -> float:
+    """The lockstep poll-before-block time: `TELEOP_LOCKSTEP_SPIN_S` (seconds) or the default."""
+    raw = os.environ.get(LOCKSTEP_SPIN_ENV, "")
+    try:
+        v = float(raw) if raw else LOCKSTEP_SPIN_S
+    except ValueError:
+        raise ConfigError(f"{LOCKSTEP_SPIN_ENV}={raw!r} is not a number of seconds") from None
+    if not 0.0 <= v <= 1.0:
+        raise ConfigError(f"{LOCKSTEP_SPIN_ENV}={raw!r} must be between 0 and 1 s")
+    return v

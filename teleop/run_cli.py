@@ -299,6 +299,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     if a.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise ConfigError("--gui needs a display (DISPLAY or WAYLAND_DISPLAY is not set); "
                           "on a headless host use --serve to watch in a browser")
+    from teleop.clock import lockstep_spin_s
+
+    lockstep_spin_s()  # the sites read it from the environment: a bad value fails here, once
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
     work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
     try:

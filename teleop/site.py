@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from teleop import link, wire
-from teleop.clock import Pacer
+from teleop.clock import Pacer, lockstep_spin_s
 from teleop.control.base import Remote
 from teleop.engine import Agent, ReleaseBuffer, SiteEngine
 from teleop.errors import PeerLost, TeleopError
@@ -78,6 +78,7 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
              stop: threading.Event | None = None) -> int:
     """Run one site to the end of the run. Returns 0, or raises PeerLost / TeleopError."""
     stop = stop or threading.Event()
+    lockstep_spin_s()  # a bad setting is an error before the run, not in the middle of it
     sc = plan.scenario.s
     role = opts.role
     keys = link.Keys(opts.run_id)
@@ -189,6 +190,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     batch_ticks = max(1, start.min_ticks.get(_direction_out(role), 1))
     guard = SafeHold(plan, opts, eng, watch, peer_keys)
     tl = timeline(role)  # lockstep critical path, for bench/lockstep_timeline.py (off by default)
+    spin_s = lockstep_spin_s() if lockstep else 0.0
 
     def take_deliveries(msgs: list[bytes], now_s: float | None) -> None:
         nonlocal horizon
@@ -238,7 +240,10 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                     tl.record("wait", "", k)
                 last = time.monotonic()
                 t_wait0 = time.perf_counter()
+                spin_until = t_wait0 + spin_s
                 while horizon < k:
+                    while not len(rx) and time.perf_counter() < spin_until:
+                        os.sched_yield()  # releases the GIL: the delivery callback can run
                     if rx.wait(0.2):
                         h0 = horizon
                         take_deliveries(rx.drain(), None)

@@ -85,6 +85,7 @@ from typing import Any
 import numpy as np
 
 from teleop import __version__
+from teleop.clock import LOCKSTEP_SPIN_ENV
 from teleop.errors import ConfigError
 
 SPEC_KEYS = ("base", "name", "title", "description", "seeds", "duration_s", "allow_uncertified",
@@ -657,7 +658,11 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
         if payload.get("allow_uncertified"):
             cmd.append("--allow-uncertified")
         try:
-            p = subprocess.run(cmd, cwd=work, capture_output=True, text=True,
+            env = dict(os.environ)
+            spin = payload.get("lockstep_spin_s")
+            if spin is not None and LOCKSTEP_SPIN_ENV not in os.environ:
+                env[LOCKSTEP_SPIN_ENV] = str(spin)
+            p = subprocess.run(cmd, cwd=work, capture_output=True, text=True, env=env,
                                timeout=float(payload["timeout_s"]), stdin=subprocess.DEVNULL)
             rc, err_text = p.returncode, p.stderr
         except subprocess.TimeoutExpired as e:
@@ -1180,6 +1185,12 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, jobs: int = 1, scheduler: str
 
     try:
         payloads = [payload_of(c) for c in todo]
+        if scheduler or jobs > 1:
+            # cells share the host's cores: a lockstep site that polls while it waits would take
+            # CPU from the other cells' processes (measured: two concurrent runs at 2.4-2.9x real
+            # time each with the poll, 4.3-4.7x without), so it blocks at once
+            for p in payloads:
+                p["lockstep_spin_s"] = 0.0
         if scheduler:
             _run_dask(payloads, scheduler, on_result)
         else:

@@ -386,3 +386,29 @@ def test_cli_sweep_list_and_bad_spec(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert cli.main(["sweep", str(tmp_path / "missing.toml")]) == 2
     assert "cannot read the sweep spec" in capsys.readouterr().err
     assert cli.main(["report", str(tmp_path / "o")]) == 2  # --list wrote no table
+
+
+@pytest.mark.parametrize("jobs, spin", [(1, None), (2, 0.0)])
+def test_parallel_cells_do_not_poll_while_they_wait(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                    jobs: int, spin: float | None) -> None:
+    """Cells that share the host's cores run their lockstep sites without the poll-before-block
+    (it takes CPU from the other cells); a single cell keeps the default."""
+    s = spec(tmp_path, BASE + "seeds = [1, 2]\nduration_s = 0.5\n[cells.a]\n")
+    seen: list[dict[str, Any]] = []
+    monkeypatch.setattr(sw, "_run_local", lambda payloads, j, on_result: seen.extend(payloads))
+    sw.run_sweep(s, tmp_path / "out", jobs=jobs, quiet=True)
+    assert len(seen) == 2
+    assert all(p.get("lockstep_spin_s") == spin for p in seen)
+
+
+def test_lockstep_spin_setting(monkeypatch: pytest.MonkeyPatch) -> None:
+    from teleop.clock import LOCKSTEP_SPIN_ENV, LOCKSTEP_SPIN_S, lockstep_spin_s
+
+    monkeypatch.delenv(LOCKSTEP_SPIN_ENV, raising=False)
+    assert lockstep_spin_s() == LOCKSTEP_SPIN_S
+    monkeypatch.setenv(LOCKSTEP_SPIN_ENV, "0")
+    assert lockstep_spin_s() == 0.0
+    for bad in ("abc", "-1", "5"):
+        monkeypatch.setenv(LOCKSTEP_SPIN_ENV, bad)
+        with pytest.raises(ConfigError, match=LOCKSTEP_SPIN_ENV):
+            lockstep_spin_s()
