@@ -101,17 +101,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     ap.add_argument("--recording", default="off,on")
+    ap.add_argument("--rate-hz", type=float, default=None,
+                    help="run the scenario at this control rate instead (the goals are 1 kHz's: "
+                         "at another rate the table shows where this machine's capacity ends)")
     ap.add_argument("--json", help="write the raw figures here")
     a = ap.parse_args(argv)
+    import tomllib
+
     from teleop.plan import make_plan
     from teleop.scenario import load_scenario
+    from teleop.sweep import to_toml
 
-    print_machine("wall clock: loop quality at 1 kHz (3 processes) and middleman precision")
+    tmp = Path(tempfile.mkdtemp(prefix="bench-wall-"))
+    if a.rate_hz:
+        sc = tomllib.loads(Path(a.scenario).read_text())
+        sc.setdefault("run", {})["control_rate_hz"] = a.rate_hz
+        a.scenario = str(tmp / Path(a.scenario).name)
+        Path(a.scenario).write_text(to_toml(sc))
     plan = make_plan(load_scenario(a.scenario, {"run.clock": "wall"}))
+    rate = 1.0 / plan.dt_s
+    print_machine(f"wall clock: loop quality at {rate:g} Hz (3 processes) and middleman precision")
     dt = plan.dt_s
     modes = a.recording.split(",")
     runs: dict[str, list[RunResult]] = {m: [] for m in modes}
-    tmp = Path(tempfile.mkdtemp(prefix="bench-wall-"))
     for i in range(a.reps):
         for m in modes:  # interleaved
             rrd = str(tmp / f"run{i}.rrd") if RECORDING_ARGS[m] else None
@@ -126,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         per_site = {s: [site_figures(r, s, dt) for r in runs[m]] for s in ("master", "slave")}
         for s, figs in per_site.items():
             med = {k: median([f[k] for f in figs]) for k in figs[0]}
-            ok = (med["miss_pct"] <= 0.1, med["p99_ms"] <= 1.1,
+            ok = (med["miss_pct"] <= 0.1, med["p99_ms"] <= 1.1 * dt * 1e3,
                   med["age_excess_p99_ms"] <= dt * 1e3 + 0.5)
             rows1.append([m, s, f"{med['p50_ms']:.3f}", f"{med['p99_ms']:.3f}",
                           f"{med['p999_ms']:.3f}", f"{med['miss_pct']:.2f}%",
