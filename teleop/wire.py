@@ -459,7 +459,12 @@ def decode_deliver(
     A bad envelope rejects the whole message; a bad inner sample is kept as a `Reject` in its
     `Delivered.sample` so that the receiver can count it and still use the horizon.
     """
-    obj = _unpack(buf, MAX_MESSAGE_BYTES)
+    return _deliver_from_unpacked(_unpack(buf, MAX_MESSAGE_BYTES), run, token, n, src, now_s,
+                                  future_tolerance_s)
+
+
+def _deliver_from_unpacked(obj: object, run: str, token: str, n: int | None, src: str | None,
+                           now_s: float | None, future_tolerance_s: float) -> Deliver | Reject:
     if isinstance(obj, Reject):
         return obj
     env = _check_envelope(obj, run, token)
@@ -822,8 +827,7 @@ def decode_deliver_columns(
         if isinstance(env, Reject):
             return env
         return _delivers_columns(env, n, src, now_s, future_tolerance_s)
-    return decode_deliver(buf, run=run, token=token, n=n, src=src, now_s=now_s,
-                          future_tolerance_s=future_tolerance_s)
+    return _deliver_from_unpacked(obj, run, token, n, src, now_s, future_tolerance_s)
 
 
 def _str_field(env: dict[str, Any], key: str, limit: int = 256) -> str | Reject:
