@@ -25,22 +25,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from teleop.procs import module_pid
+
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
 
 
 def _pids(run_id: str, module: str) -> list[int]:
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{d}/cmdline").read_bytes()
-        except OSError:
-            continue
-        if f"-m\0{module}\0".encode() in cmd and f"\0{run_id}\0".encode() in cmd:
-            out.append(int(d))
-    return out
+    p = module_pid(run_id, module)
+    return [] if p is None else [p]
 
 
 def _wait_pid(run_id: str, module: str, timeout: float = 60.0) -> int:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from teleop.procs import module_pid
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,19 +37,8 @@ def rss_kib(pid: int) -> int:
 
 
 def pids_of(run_id: str) -> dict[str, int]:
-    found = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if run_id.encode() in cmd:
-            for m in ("netem", "master_site", "slave_site"):
-                if m.encode() in cmd:
-                    found[m] = int(d)
-    return found
+    found = {m: module_pid(run_id, m) for m in ("netem", "master_site", "slave_site")}
+    return {m: p for m, p in found.items() if p is not None}
 
 
 def main() -> int:

@@ -19,6 +19,7 @@ import pytest
 from helpers import ROOT, SCENARIOS, run_summary, teleop
 
 from teleop import link, wire
+from teleop.procs import module_pid, run_processes
 
 DEMO = SCENARIOS / "demo.toml"
 
@@ -31,17 +32,7 @@ def spawn_run(tmp: Path, *args: str) -> subprocess.Popen[str]:
 
 def run_pids(run_id: str) -> list[int]:
     """The processes of a run (they all carry --run-id RUN on their command line)."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{d}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"--run-id" in cmd and run_id.encode() in cmd and int(d) != os.getpid():
-            out.append(int(d))
-    return out
+    return list(run_processes(run_id))
 
 
 def wait_for(pred, timeout: float, what: str):
@@ -55,14 +46,7 @@ def wait_for(pred, timeout: float, what: str):
 
 
 def site_pid(run_id: str, module: str) -> int:
-    def find():
-        for pid in run_pids(run_id):
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
-            if f"-m\0{module}\0".encode() in cmd:
-                return pid
-        return None
-
-    return wait_for(find, 60, f"{module} of {run_id}")
+    return wait_for(lambda: module_pid(run_id, module), 60, f"{module} of {run_id}")
 
 
 def wait_running(run_id: str, timeout: float = 60.0) -> None:
