@@ -74,9 +74,20 @@ class RunResult:
     threads_cpu_s: dict[str, dict[str, float]] = field(default_factory=dict)  # whole life
     threads_cpu0_s: dict[str, dict[str, float]] = field(default_factory=dict)  # at the start
     recorded: bool = False
+    _sim_s: float | None = None
+
+    def lighten(self) -> RunResult:
+        """Drop the telemetry and the middleman's records (~100 MB per 10 s run), keeping the
+        figures: a benchmark that holds many runs would otherwise measure its own garbage
+        collector in the bare loop it runs in the same process."""
+        self._sim_s = self.sim_s
+        self.traces, self.netrecs = {}, {}
+        return self
 
     @property
     def sim_s(self) -> float:
+        if self._sim_s is not None:
+            return self._sim_s
         n = min(len(t) for t in self.traces.values())
         dt = self.summary.get("dt_s") or 1e-3
         return float(n * dt)

@@ -16,6 +16,7 @@ the bare loop; >= 3x for planar2 with a 1-tick minimum delay.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 from pathlib import Path
 
@@ -53,8 +54,9 @@ def main(argv: list[str] | None = None) -> int:
                                               "run.clock": "lockstep"}))
         bare, tb = [], []
         for _ in range(a.reps):  # interleaved: the machine's load hits both alike
+            gc.collect()  # not during the timed loop
             bare.append(run_bare(plan))
-            tb.append(run_testbed(path, clock="lockstep", duration_s=a.duration))
+            tb.append(run_testbed(path, clock="lockstep", duration_s=a.duration).lighten())
         digests_equal = all(b.digest == t.digest for b, t in zip(bare, tb, strict=True))
         n = plan.scenario.s.run.n_ticks
         rtf_bare = median([b.rtf for b in bare])

@@ -61,6 +61,31 @@ def print_summary(s: dict[str, Any], console: Console | None = None) -> None:
     con.print(line)
     con.print(f"trajectory digest {s['trajectory_digest'][:16]}…"
               + ("" if s.get("complete", True) else "  [red]INCOMPLETE[/]"))
+    for w in warnings(s):
+        con.print(f"[yellow]warning:[/] {w}")
+
+
+MISS_WARN = 0.01  # a wall-clock run that missed more deadlines than this is told so
+
+
+def warnings(s: dict[str, Any]) -> list[str]:
+    """What a user must not overlook in a summary: the delay bound broken (the certificate
+    does not cover the run), and a host that could not keep the wall-clock rate."""
+    out = []
+    n = s["violations"].get("age_over_dbar_ticks") or 0
+    if n:
+        out.append(f"the sample in use was older than dbar on {n} ticks: the certificate "
+                   "(Theorem 2) does not cover this run")
+    tm = s.get("timing") or {}
+    missed = {site: (tm.get(site) or {}).get("deadline_miss_fraction") for site in
+              ("master", "slave")}
+    bad = {k: v for k, v in missed.items() if isinstance(v, int | float) and v > MISS_WARN}
+    if bad:
+        which = ", ".join(f"{k} {v:.1%}" for k, v in bad.items())
+        out.append(f"deadlines missed ({which}): this host did not keep "
+                   f"{_f(s['control_rate_hz'], ' Hz')} with three processes "
+                   "(bench/README.md: wall-clock figures and what they need)")
+    return out
 
 
 class Progress:
