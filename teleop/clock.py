@@ -111,9 +111,10 @@ class Pacer:
 
 # Lockstep: a site that must wait for the other's batch first polls its mailbox, yielding the
 # CPU (sched_yield) between polls, for up to this long, and only then blocks. A blocked site's
-# vCPU halts, and waking it for the next delivery costs more latency than the whole round trip
-# (bench/README.md: ~+25 % real-time factor on the 2-core VM). It only spins while it has nothing
-# else to do and gives way to any runnable thread; 0 turns it off.
+# vCPU halts: it wakes later, and computes its next ticks ~40 % slower (53 against 37 us of CPU
+# per tick on the 2-core VM; bench/README.md: 4.4-5.9x -> 5.0-7.4x real time). It only spins
+# while it has nothing else to do and gives way to any runnable thread; 0 turns it off (as
+# `teleop sweep` does for cells that share the host).
 LOCKSTEP_SPIN_ENV = "TELEOP_LOCKSTEP_SPIN_S"
 LOCKSTEP_SPIN_S = 0.005
 
