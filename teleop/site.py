@@ -102,8 +102,10 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             closers.append(watch)
             tx = link.Publisher(ses, keys.tx(_direction_out(role)))
             closers.append(tx)
-            tele = link.Publisher(ses, keys.tele(role), priority=link.PRIORITY_TELEMETRY,
-                                  express=False)
+            # telemetry from a thread of its own: a blocked put (a slow observer) must not stall
+            # the control loop (bench/README.md: up to 12 ms per 80 KB batch inline)
+            tele = link.BackgroundPublisher(link.Publisher(
+                ses, keys.tele(role), priority=link.PRIORITY_TELEMETRY, express=False))
             closers.append(tele)
             hello = link.Publisher(ses, keys.hello(role), priority=link.PRIORITY_CONTROL)
             closers.append(hello)
@@ -162,7 +164,7 @@ def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> link.ClockOff
 
 def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.Start,
           offset: link.ClockOffset, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
-          tx: link.Publisher, tele: link.Publisher, stop: threading.Event) -> int:
+          tx: link.Publisher, tele: link.BackgroundPublisher, stop: threading.Event) -> int:
     role = opts.role
     dt = plan.dt_s
     N = start.n_ticks

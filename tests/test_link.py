@@ -237,3 +237,33 @@ def _main(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     sys.exit(_main(sys.argv[1:]))
+
+
+def test_background_publisher_keeps_order_and_flushes_on_close() -> None:
+    """Telemetry's publisher: put only queues (the loop never waits for Zenoh), a thread
+    publishes in order, close() sends what is still queued, a put after close is an error."""
+    keys = link.Keys(RUN)
+    with link.open_session(["tcp/127.0.0.1:0"], [], mode="router") as hub:
+        eps = link.bound_endpoints(hub)
+        with link.open_session([], eps, mode="client") as a, \
+                link.open_session([], eps, mode="client") as b:
+            mb = link.Mailbox(b, keys.tele("master"))
+            try:
+                inner = link.Publisher(a, keys.tele("master"), express=False)
+                assert inner.wait_matching(5.0)
+                bg = link.BackgroundPublisher(inner)
+                payloads = [bytes([i % 256]) * (1000 + i) for i in range(300)]
+                for p in payloads:
+                    bg.put(p)
+                bg.close()  # flushes: everything queued is published before it returns
+                assert bg.pending() == 0 and bg.errors == 0
+                with pytest.raises(RuntimeError):
+                    bg.put(b"late")
+                got: list[bytes] = []
+                deadline = time.monotonic() + 10.0
+                while len(got) < len(payloads) and time.monotonic() < deadline:
+                    if mb.wait(0.1):
+                        got.extend(mb.drain())
+                assert got == payloads
+            finally:
+                mb.close()
