@@ -747,16 +747,11 @@ class _Middleman:
             return
         s = d.inbox.admit(msg)
         if isinstance(s, wire.Reject):
-            d.stats.rejected[s.reason] += 1
-            d.batch.add_reject(s.reason)
+            _count_reject(d, s.reason)
             return
         d.stats.received += 1
         if self.lockstep:
-            t_send = s.seq * self.dt_s
-            delays = d.channel.decide(s.seq, t_send)
-            rts = [s.seq + ticks(x, self.dt_s) for x in delays]
-            d.stats.decided([float(r) for r in rts])
-            d.stats.delays_s.extend(delays)
+            t_send, delays, rts = self._decide_lockstep(d, s.seq)
             d.batch.add(s.seq, t_send, t_recv, delays, rts)
             horizon = s.seq + d.channel.min_ticks
             d.pub_rx.put(
@@ -770,6 +765,17 @@ class _Middleman:
             d.stats.released += len(delays)
             return
         self._schedule_wall(d, s, buf, t_recv)
+
+    def _decide_lockstep(self, d: _Dir, seq: int) -> tuple[float, list[float], list[int]]:
+        """Lockstep: the copies of admitted sample `seq` (send time, added delays, release
+        ticks), counted in the direction's stats; single samples and batch rows alike."""
+        dt = self.dt_s
+        t_send = seq * dt
+        delays = d.channel.decide(seq, t_send)
+        rts = [seq + ticks(x, dt) for x in delays]
+        d.stats.decided([float(r) for r in rts])
+        d.stats.delays_s.extend(delays)
+        return t_send, delays, rts
 
     def _schedule_wall(self, d: _Dir, s: wire.Sample, buf: bytes, t_recv: float) -> None:
         """Wall clock: decide the copies of one sample and hand them to the release thread."""
@@ -799,8 +805,7 @@ class _Middleman:
         for row in rows:
             s = d.inbox.admit(row)
             if isinstance(s, wire.Reject):
-                d.stats.rejected[s.reason] += 1
-                d.batch.add_reject(s.reason)
+                _count_reject(d, s.reason)
                 continue
             d.stats.received += 1
             self._schedule_wall(d, s, wire.encode_sample(s, run=self.run_id, token=self.token),
@@ -813,45 +818,33 @@ class _Middleman:
         both sites: bench/README.md)."""
         finite: list[bool] = np.asarray(np.isfinite(b.q).all(axis=1)
                                         & np.isfinite(b.qd).all(axis=1)).tolist()
-        inbox, stats, channel = d.inbox, d.stats, d.channel
+        inbox, stats = d.inbox, d.stats
         width = b.q.shape[1]
-        dt = self.dt_s
-        newest = inbox.newest.get(b.src, -1)
+        newest = -1
         idx: list[int] = []
         rts_out: list[int] = []
         delays_out: list[float] = []
         recs: list[tuple[int, float, list[float], list[int]]] = []
         for i in range(len(b)):
             seq = b.seq0 + i
-            reason: wire.RejectReason | None = None
+            reason: wire.RejectReason | None
             if not finite[i]:
                 reason = "non_finite"
-            elif seq <= newest:
-                reason = "stale_seq"
-            elif inbox.n is not None and width != inbox.n:
-                reason = "bad_length"
+                inbox.rejects[reason] += 1  # as Inbox.admit counts a rejected row
+            else:
+                reason = inbox.admit_seq(b.src, seq, width)
             if reason is not None:
-                inbox.rejects[reason] += 1
-                stats.rejected[reason] += 1
-                d.batch.add_reject(reason)
+                _count_reject(d, reason)
                 continue
-            if inbox.n is None:
-                inbox.n = width  # the first admitted sample fixes n (as Inbox.admit)
             newest = seq
-            inbox.accepted += 1
             stats.received += 1
-            t_send = seq * dt
-            delays = channel.decide(seq, t_send)
-            rts = [seq + ticks(x, dt) for x in delays]
-            stats.decided([float(r) for r in rts])
-            stats.delays_s.extend(delays)
+            t_send, delays, rts = self._decide_lockstep(d, seq)
             recs.append((seq, t_send, delays, rts))
             idx.extend([i] * len(rts))
             rts_out.extend(rts)
             delays_out.extend(delays)
         if not recs:
             return
-        inbox.newest[b.src] = newest
         d.batch.add_many(recs, t_recv)
         if idx == list(range(len(b))):  # every row once: forward the columns as they came
             q_raw, qd_raw = b.q_raw, b.qd_raw
@@ -863,7 +856,7 @@ class _Middleman:
                 run=self.run_id, token=self.token, src=d.src,
                 seq=[b.seq0 + i for i in idx], t=[b.t[i] for i in idx],
                 release_tick=rts_out, delay_s=delays_out, q=q_raw, qd=qd_raw,
-                horizon=newest + channel.min_ticks,
+                horizon=newest + d.channel.min_ticks,
             )
         )
         stats.released += len(idx)
@@ -930,6 +923,11 @@ class _Middleman:
                 _us(own.get("p99")),
             )
             self.last_stats[name] = body
+
+
+def _count_reject(d: _Dir, reason: wire.RejectReason) -> None:
+    d.stats.rejected[reason] += 1
+    d.batch.add_reject(reason)
 
 
 def _us(x: object) -> str:

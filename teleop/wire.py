@@ -1038,17 +1038,28 @@ class Inbox:
             self.rejects[sample.reason] += 1
             return sample
         last = self.newest.get(sample.src, -1)
-        if sample.seq <= last:
-            self.rejects["stale_seq"] += 1
-            return Reject("stale_seq", f"seq {sample.seq} <= newest {last}")
-        if self.n is None:
-            self.n = len(sample.q)  # the first admitted sample fixes n for this inbox
-        elif len(sample.q) != self.n:
-            self.rejects["bad_length"] += 1
-            return Reject("bad_length", f"q has {len(sample.q)} values, expected {self.n}")
-        self.newest[sample.src] = sample.seq
-        self.accepted += 1
+        reason = self.admit_seq(sample.src, sample.seq, len(sample.q))
+        if reason == "stale_seq":
+            return Reject(reason, f"seq {sample.seq} <= newest {last}")
+        if reason == "bad_length":
+            return Reject(reason, f"q has {len(sample.q)} values, expected {self.n}")
         return sample
+
+    def admit_seq(self, src: str, seq: int, n: int) -> RejectReason | None:
+        """`admit` of a valid sample known by its stream, seq and length only (a batch row):
+        None when admitted, else the reason (counted)."""
+        if seq <= self.newest.get(src, -1):
+            reason: RejectReason = "stale_seq"
+        elif self.n is not None and n != self.n:
+            reason = "bad_length"
+        else:
+            if self.n is None:
+                self.n = n  # the first admitted sample fixes n for this inbox
+            self.newest[src] = seq
+            self.accepted += 1
+            return None
+        self.rejects[reason] += 1
+        return reason
 
     def receive(
         self,
