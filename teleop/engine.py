@@ -180,6 +180,15 @@ class SiteEngine:
         else:
             self._state = st
 
+    def _count(self, sat: bool, speed_over: bool, jl: bool, age: float) -> None:
+        """Count one tick's bound checks (both ticks). The held sample is used until the next
+        tick: the proof needs age + dt <= dbar."""
+        counts = self.counts
+        counts["saturated"] += sat
+        counts["speed_over"] += speed_over
+        counts["joint_limit"] += jl
+        counts["age_over_dbar"] += age + self.dt > self._age_limit
+
     def decoupled_remote(self, last: Held) -> Held:
         """The remote input of a safe hold: this site's own proxy (or robot) position, at rest,
         so the proxy-proxy coupling exerts no force. It keeps the send time of the last real
@@ -229,13 +238,7 @@ class SiteEngine:
         age = (t if t_now_s is None else t_now_s) - held.t_send_s
         speed_over = float(qd.dot(qd)) > self._vbar2
         jl = bool(np.count_nonzero(q < self._lower_tol) or np.count_nonzero(q > self._upper_tol))
-        # the held sample is used until the next tick: the proof needs age + dt <= dbar
-        age_over = age + self.dt > self._age_limit
-        counts = self.counts
-        counts["saturated"] += sat
-        counts["speed_over"] += speed_over
-        counts["joint_limit"] += jl
-        counts["age_over_dbar"] += age_over
+        self._count(sat, speed_over, jl, age)
         # one row: VEC_FIELDS = q, qd, qh, qhd, tau, tau_ext, tau_cmd, remote_q; then M; then
         # SCALAR_FIELDS = age_s, V2, saturated, speed_over, joint_limit, tau_ext_norm, overrun,
         # period_s, hold (|ext| = sqrt(ext . ext), what np.linalg.norm computes)
@@ -310,12 +313,7 @@ class SiteEngine:
             if x < lo or x > hi:
                 jl = True
                 break
-        age_over = age + self.dt > self._age_limit
-        counts = self.counts
-        counts["saturated"] += sat
-        counts["speed_over"] += speed_over
-        counts["joint_limit"] += jl
-        counts["age_over_dbar"] += age_over
+        self._count(sat, speed_over, jl, age)
         M = rb.mass_matrix_flat(q)
         v2 = self.v2.push(out.qd)
         ext_norm = math.sqrt(ext_a.dot(ext_a))
