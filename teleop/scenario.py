@@ -235,6 +235,13 @@ def parse_scenario(text: str, *, source: str = "scenario",
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = value
+    return validate_scenario(data, source=source, text=text, path=path)
+
+
+def validate_scenario(data: dict[str, Any], *, source: str, text: str = "",
+                      path: Path | None = None) -> LoadedScenario:
+    """A scenario's parsed data validated: its fields, then the cross-field checks (the delay
+    cap, files); every error is one line naming `source`."""
     try:
         sc = Scenario.model_validate(data)
     except ValidationError as e:

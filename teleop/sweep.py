@@ -478,20 +478,10 @@ def cell_key(scenario: Mapping[str, Any], files: Mapping[str, Path],
 
 def _validate(data: dict[str, Any], where: str) -> dict[str, Any]:
     """Validate as a scenario; return the validated dump (defaults filled, None left out)."""
-    from pydantic import ValidationError
+    from teleop.scenario import validate_scenario
 
-    from teleop.scenario import LoadedScenario, Scenario, _explain
-
-    try:
-        sc = Scenario.model_validate(data)
-    except ValidationError as e:
-        raise ConfigError(_explain(e, where)) from None
-    except ValueError as e:
-        raise ConfigError(f"{where}: {e}") from None
-    try:  # the cross-field network checks (delay cap etc.); paths are absolute by now
-        LoadedScenario(sc, "", None)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {e}") from None
+    # with the cross-field network checks (delay cap etc.); paths are absolute by now
+    sc = validate_scenario(data, source=where).s
     out: dict[str, Any] = sc.model_dump(mode="json", exclude_none=True)
     return out
 
