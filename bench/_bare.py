@@ -15,12 +15,12 @@ from dataclasses import dataclass
 from master_site.operators import make_operator
 from netem.models import Channel, direction_seed, ticks
 from slave_site.scenes import make_scene
-from teleop.engine import Agent, ReleaseBuffer, SiteEngine
+from teleop.net.roles import SITES, Site, other
+from teleop.observe.summary import digest
+from teleop.observe.telemetry import JointView
 from teleop.plan import Plan
-from teleop.robot import Robot
-from teleop.summary import digest
-from teleop.telemetry import JointView
-from teleop.theory.gains import SITES, Site, other
+from teleop.robot.arm import Robot
+from teleop.site.engine import Agent, ReleaseBuffer, SiteEngine
 
 _DIR: dict[Site, str] = {"master": "master_to_slave", "slave": "slave_to_master"}
 

@@ -2,7 +2,7 @@
 what a benchmark needs besides the summary: the middleman's full ``netstats``, its per-message
 records, the joined telemetry, the child pids and their CPU time (from /proc) over the loop.
 
-The building blocks are the launcher's own (``teleop.run_cli``: ``Child``, ``stop_children``,
+The building blocks are the launcher's own (``teleop.cli.run``: ``Child``, ``stop_children``,
 ``make_recorder``, the argument parser), so a benchmark run is a ``teleop run``.
 """
 
@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from teleop import run_cli
-from teleop.collect import Collector
-from teleop.link import free_port, open_session, wait_ready_file
-from teleop.telemetry import JointView, SiteTrace
+from teleop.cli import run as run_cli
+from teleop.net.link import free_port, open_session, wait_ready_file
+from teleop.observe.collect import Collector
+from teleop.observe.telemetry import JointView, SiteTrace
 
 _CLK = os.sysconf("SC_CLK_TCK")
 
@@ -111,7 +111,7 @@ class RunResult:
 
 def _namespace(scenario: str, extra: list[str]) -> argparse.Namespace:
     """The `teleop run` arguments as the launcher parses them (its defaults included)."""
-    from teleop.cli import _Parser
+    from teleop.cli.main import _Parser
 
     p = _Parser(prog="bench")
     sub = p.add_subparsers(dest="cmd")

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench._common import SCENARIOS, print_machine, q, save_json, table  # noqa: E402
 from bench._testbed import run_testbed  # noqa: E402
 from bench.lockstep import CASES  # noqa: E402
-from teleop import timeline  # noqa: E402
+from teleop.net import timeline
 
 _DIRECTION = {"master": "master_to_slave", "slave": "slave_to_master"}
 _OTHER = {"master": "slave", "slave": "master"}

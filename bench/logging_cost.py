@@ -31,15 +31,15 @@ import numpy as np  # noqa: E402
 from bench._common import SCENARIOS, goal, median, print_machine, save_json, table  # noqa: E402
 from bench._testbed import run_testbed  # noqa: E402
 
-TELE_BATCH = 100  # ticks per telemetry batch (teleop.site.TELE_BATCH)
+TELE_BATCH = 100  # ticks per telemetry batch (teleop.site.process.TELE_BATCH)
 
 
 def site_loop(plan, n_ticks: int, mode: str, rrd: str | None):  # type: ignore[no-untyped-def]
     """One site (master) ticking alone against a still remote, logging per `mode`."""
     from master_site.operators import make_operator
-    from teleop.engine import ReleaseBuffer, SiteEngine
-    from teleop.recording import AsyncRecorder, Recorder
-    from teleop.robot import Robot
+    from teleop.recording.recorder import AsyncRecorder, Recorder
+    from teleop.robot.arm import Robot
+    from teleop.site.engine import ReleaseBuffer, SiteEngine
 
     sc = plan.scenario.s
     rec = arec = None

@@ -45,7 +45,7 @@ def _direct_key(run: str) -> str:
 
 
 def _wait_start(ses, keys, run, token, role, stop_after_s=30.0):  # type: ignore[no-untyped-def]
-    from teleop import link, wire
+    from teleop.net import link, wire
 
     hello = link.Publisher(ses, keys.hello(role), priority=link.PRIORITY_CONTROL)
     box = link.Mailbox(ses, keys.start)
@@ -70,7 +70,7 @@ def receiver(a: argparse.Namespace) -> int:
     """The slave stand-in: timestamps every arrival on m2s/rx and on the direct key."""
     import zenoh
 
-    from teleop import link, wire
+    from teleop.net import link, wire
 
     keys = link.Keys(a.run_id)
     token = Path(a.token_file).read_text().strip()
@@ -118,8 +118,8 @@ def sender(ses, ses_direct, a: argparse.Namespace,  # type: ignore[no-untyped-de
            run_id: str, token: str, n_msgs: int, out: str) -> dict[str, list[int]]:
     """The master stand-in (in this process): one sample through the middleman and one direct
     payload per period, alternating which goes first."""
-    from teleop import link, wire
-    from teleop.clock import Pacer
+    from teleop.net import link, wire
+    from teleop.site.clock import Pacer
 
     keys = link.Keys(run_id)
     sent: dict[str, list[int]] = {"netem": [0] * n_msgs, "direct": [0] * n_msgs}
@@ -190,8 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.role == "receiver":
         return receiver(a)
 
-    from teleop import link, wire
-    from teleop.link import free_port, wait_ready_file
+    from teleop.net import link, wire
+    from teleop.net.link import free_port, wait_ready_file
 
     print_machine("transport overhead: middleman (0 added delay) vs a direct Zenoh pair")
     run_id = f"t{int(time.time())}-{secrets.token_hex(3)}"

@@ -7,7 +7,8 @@ and on, and the middleman's release precision, from the same runs (interleaved, 
 Recording = Rerun logging by the launcher (``teleop run --save``): the sites and the middleman
 do not log themselves, so "on" measures what the observer's logging costs the control loops
 through the shared cores. RECORDING HOOK: when the sites log (an ``AsyncRecorder`` per site, see
-``teleop.recording``), add its flag to ``RECORDING_ARGS["on"]`` and nothing else changes here;
+``teleop.recording.recorder``), add its flag to ``RECORDING_ARGS["on"]`` and nothing else
+changes here;
 ``bench/logging_cost.py`` measures the in-loop cost of that logging directly.
 
 Per site: tick period p50 / p99 / p99.9, deadline-miss fraction (a tick whose work ends after
@@ -108,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     import tomllib
 
+    from teleop.lab.sweep import to_toml
     from teleop.plan import make_plan
     from teleop.scenario import load_scenario
-    from teleop.sweep import to_toml
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-wall-"))
     if a.rate_hz:

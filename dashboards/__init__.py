@@ -1,4 +1,4 @@
-"""Blueprints as code for the run recordings (``teleop.entities`` paths only).
+"""Blueprints as code for the run recordings (``teleop.recording.entities`` paths only).
 
 ``python -m dashboards`` writes one ``<name>.rbl`` per dashboard next to this file; ``rerun
 RUN.rrd tracking.rbl`` (or ``teleop replay RUN.rrd --dashboard tracking``) applies one.
@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
-from teleop.entities import APPLICATION_ID
+from teleop.recording.entities import APPLICATION_ID
 
 from .blueprints import DASHBOARDS, DEFAULT, network, stability, timing, tracking
 

@@ -1,4 +1,4 @@
-"""The dashboards: Rerun blueprints as code, over the entity paths of ``teleop.entities``.
+"""The dashboards: Rerun blueprints as code, over the entity paths of ``teleop.recording.entities``.
 
 ``tracking`` (the default): both robots in 3D, joint and proxy positions, the error norm inside
 the S_I / S_A bands with the envelope (the paper's radii as printed are there but hidden: toggle
@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import rerun.blueprint as rrb
 
-from teleop import entities as ent
+from teleop.recording import entities as ent
 
 #: every dashboard opens on the simulated-time timeline
 _TIME = ent.SIM_TIME
@@ -54,7 +54,8 @@ def _events() -> rrb.TextLogView:
 
 
 #: the 3D camera: behind the two bases (master at +y on the left, slave at -y on the right, see
-#: teleop.recording.WORLD_OFFSET_M), raised so that a planar arm (z = 0) and an upright one both
+#: teleop.recording.recorder.WORLD_OFFSET_M), raised so that a planar arm (z = 0) and an
+#: upright one both
 #: show; the robots reach along +x
 EYE_POSITION = (-1.4, 0.0, 5.0)
 EYE_TARGET = (0.9, 0.0, 0.0)
@@ -141,5 +142,6 @@ DASHBOARDS: dict[str, Callable[[], rrb.Blueprint]] = {
     "timing": timing,
 }
 DEFAULT = ent.DEFAULT_DASHBOARD
-# teleop replay knows the names from teleop.entities (it does not import this package)
-assert tuple(DASHBOARDS) == ent.DASHBOARD_NAMES, "keep teleop.entities.DASHBOARD_NAMES in step"
+# teleop replay knows the names from teleop.recording.entities (it does not import this package)
+assert tuple(DASHBOARDS) == ent.DASHBOARD_NAMES, \
+    "keep teleop.recording.entities.DASHBOARD_NAMES in step"

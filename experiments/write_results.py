@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from teleop.report_cli import FIGURES, Report, fmt, label_of, markdown_table
+from teleop.lab.report import FIGURES, Report, fmt, label_of, markdown_table
 
 Row = dict[str, Any]
 HERE = Path(__file__).resolve().parent

@@ -28,7 +28,7 @@ import numpy as np
 
 from teleop.errors import ConfigError
 from teleop.plan import Plan
-from teleop.robot import Robot
+from teleop.robot.arm import Robot
 from teleop.scenario import OperatorConfig
 from teleop.theory.gains import Vec
 
@@ -188,7 +188,7 @@ class Replay(Operator):
             raise ConfigError("operator.trace: model = 'replay' needs a CSV trace path "
                               "(or a run's .rrd)")
         if str(cfg.trace).endswith(".rrd"):  # the master's tau_ext of a recorded run
-            from teleop.recording import operator_trace_of
+            from teleop.recording.recorder import operator_trace_of
 
             try:
                 self.t, self.vals = operator_trace_of(cfg.trace)

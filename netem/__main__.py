@@ -13,22 +13,22 @@ import logging
 import sys
 
 from netem.middleman import run_middleman
-from teleop import link
-from teleop.errors import TeleopError
-from teleop.run_cli import (
+from teleop.cli.run import (
     add_network_args,
     add_scenario_args,
     apply_zenoh_config,
     overrides_of,
     token_of,
 )
+from teleop.errors import TeleopError
+from teleop.net import link
 from teleop.scenario import load_scenario
 
 log = logging.getLogger("netem")
 
 
 def main(argv: list[str] | None = None) -> int:
-    from teleop.cli import _Parser
+    from teleop.cli.main import _Parser
 
     ap = _Parser(prog="python -m netem", description="the netem-style middleman")
     add_scenario_args(ap)

@@ -1,13 +1,13 @@
 """The middleman: receives each site's samples, delays/drops/duplicates/reorders them with a
 seeded `Channel` per direction, and delivers them to the other site.
 
-Protocol (keys in `teleop.link.Keys`):
+Protocol (keys in `teleop.net.link.Keys`):
 1. Declare everything, then write the ready file (JSON: pid, endpoints, run_id).
 2. Wait for `hello` from master and slave and for their liveliness tokens (bounded).
 3. Publish `start` (t0 = now + `start_lead_s`, monotonic ns of this host; dt; clock; seed;
    n_ticks; min_ticks per direction), repeated every 50 ms until both sites' first samples came
    (a subscription can reach us after the hello that followed it; sites ignore repeats).
-4. Per direction, every sample on `*/tx` is validated (`teleop.wire`), decided (`Channel`) and
+4. Per direction, every sample on `*/tx` is validated (`teleop.net.wire`), decided (`Channel`) and
    recorded, then delivered on `*/rx`. This happens on Zenoh's receive thread as the sample
    arrives (`link.Listener`): no queue and no hand-over to the main thread per message.
    - wall: each copy at `t0 + t_send + d` by the release thread (a Condition wait with the
@@ -48,11 +48,12 @@ from typing import Any
 import numpy as np
 
 from netem.models import Channel, direction_seed, ticks
-from teleop import link, wire
-from teleop.clock import AdaptiveSpin
 from teleop.errors import ConfigError, PeerLost
-from teleop.netconfig import DIRECTIONS, ChannelSpec, Direction
-from teleop.timeline import Timeline, timeline
+from teleop.net import link, wire
+from teleop.net.netconfig import ChannelSpec
+from teleop.net.roles import DIRECTIONS, Direction
+from teleop.net.timeline import Timeline, timeline
+from teleop.site.clock import AdaptiveSpin
 
 log = logging.getLogger("netem")
 
@@ -230,7 +231,7 @@ class ReleaseThread(threading.Thread):
 
     Waits on a Condition until a spin before the earliest release (with the thread's timer
     slack lowered to 1 ns), then spins on `time.monotonic_ns()`. The spin adapts
-    (`teleop.clock.AdaptiveSpin`): a running 95th percentile of the wait's oversleep, at most
+    (`teleop.site.clock.AdaptiveSpin`): a running 95th percentile of the wait's oversleep, at most
     `spin_s`; a fixed 200 us per release at 2 kHz is ~40 % of a core. A message scheduled for
     the past is published at once.
     """

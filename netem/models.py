@@ -35,7 +35,8 @@ from typing import Final
 
 import numpy as np
 
-from teleop.netconfig import DIRECTIONS, ChannelSpec, Direction, load_trace
+from teleop.net.netconfig import ChannelSpec, load_trace
+from teleop.net.roles import DIRECTIONS, Direction
 
 _TICK_EPS: Final = 1e-9
 

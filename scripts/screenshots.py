@@ -43,7 +43,12 @@ def record(scenario: Path, out: Path, timeout_s: float) -> None:
 
 
 def serve(rrd: Path, rbl: Path, log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    from teleop.recording import SERVER_START_TIMEOUT_S, _wait_port, free_port, rerun_cli_path
+    from teleop.recording.recorder import (
+        SERVER_START_TIMEOUT_S,
+        _wait_port,
+        free_port,
+        rerun_cli_path,
+    )
 
     grpc, web = free_port(), free_port()
     argv = [str(rerun_cli_path()), "--web-viewer", "--bind", "127.0.0.1", "--port", str(grpc),

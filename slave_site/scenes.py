@@ -18,9 +18,9 @@ from __future__ import annotations
 import numpy as np
 import pybullet as p
 
-from teleop.geometry import quat_x_to
 from teleop.plan import Plan
-from teleop.robot import Robot
+from teleop.robot.arm import Robot
+from teleop.robot.geometry import quat_x_to
 from teleop.scenario import EnvironmentConfig
 from teleop.theory.gains import Vec
 

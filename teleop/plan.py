@@ -11,12 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from teleop.errors import ConfigError
-from teleop.robot import Robot
-from teleop.robot_constants import constants_for
+from teleop.net.roles import SITES, Site
+from teleop.robot.arm import Robot
+from teleop.robot.constants import constants_for
 from teleop.scenario import LoadedScenario, initial_positions, resolve_gains
 from teleop.theory.certificate import Certificate, CertificateInputs, certify, default_K0
 from teleop.theory.constants import RobotConstants
-from teleop.theory.gains import SITES, Gains, Site, Vec
+from teleop.theory.gains import Gains, Vec
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from teleop.errors import ConfigError
-from teleop.netconfig import NetworkConfig
-from teleop.theory.gains import SITES, Gains, Site, SiteGains, Vec
+from teleop.net.netconfig import NetworkConfig
+from teleop.net.roles import SITES, Site
+from teleop.theory.gains import Gains, SiteGains, Vec
 
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]

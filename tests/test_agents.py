@@ -9,7 +9,7 @@ from master_site.operators import make_operator
 from slave_site.scenes import make_scene
 from teleop.errors import ConfigError
 from teleop.plan import make_plan
-from teleop.robot import Robot
+from teleop.robot.arm import Robot
 from teleop.scenario import parse_scenario
 
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-import teleop.robot_constants as rcmod
-from teleop.robot import ASSETS_DIR, Robot
-from teleop.robot_constants import cache_dir, constants_for
+import teleop.robot.constants as rcmod
+from teleop.robot.arm import ASSETS_DIR, Robot
+from teleop.robot.constants import cache_dir, constants_for
 from teleop.theory.constants import (
     RobotConstants,
     christoffel_matrix,

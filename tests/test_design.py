@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from scipy.optimize import differential_evolution
 
-from teleop.cli import main
-from teleop.engine import Agent
-from teleop.loop import run_single
+from teleop.cli.main import main
+from teleop.net.roles import Site
+from teleop.observe.summary import summarize
 from teleop.plan import make_plan
-from teleop.robot_constants import constants_for
+from teleop.robot.constants import constants_for
 from teleop.scenario import load_scenario
-from teleop.summary import summarize
+from teleop.site.engine import Agent
+from teleop.site.loop import run_single
 from teleop.theory.certificate import certify
 from teleop.theory.design import (
     MARGIN_CONDITIONS,
@@ -31,7 +32,7 @@ from teleop.theory.design import (
     gains_from_scalars,
     relaxation,
 )
-from teleop.theory.gains import Site, Vec
+from teleop.theory.gains import Vec
 
 TARGET = 1e-3  # rad: planar2 reaches it a little below 1 kHz
 ARGS = ["--robot", "planar2", "--delay-max", "0.05", "--tau-h", "1", "--tau-e", "1",

@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":  # run as a child: make the project importable
     sys.path.insert(0, str(ROOT))
 
-from teleop import link, wire  # noqa: E402
 from teleop.errors import ConfigError  # noqa: E402
+from teleop.net import link, wire  # noqa: E402
 
 RUN = "linktest"
 TOKEN = "t0k"

@@ -25,8 +25,9 @@ import numpy as np
 import pytest
 
 from netem.models import Channel, direction_seed, ticks
-from teleop import link, wire
-from teleop.netconfig import DIRECTIONS, NetworkConfig
+from teleop.net import link, wire
+from teleop.net.netconfig import NetworkConfig
+from teleop.net.roles import DIRECTIONS
 
 pytestmark = pytest.mark.slow
 

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from netem.models import Channel, direction_seed, ticks
 from teleop.errors import ConfigError
-from teleop.netconfig import BurstConfig, ChannelSpec, NetworkConfig
+from teleop.net.netconfig import BurstConfig, ChannelSpec, NetworkConfig
 
 DT = 0.001
 

@@ -27,11 +27,13 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from teleop import __version__, wire
-from teleop import entities as ent
-from teleop.loop import run_single
+from teleop import __version__
+from teleop.net import wire
+from teleop.observe.summary import summarize
+from teleop.observe.telemetry import JointView, SiteTrace
 from teleop.plan import Plan, make_plan
-from teleop.recording import (
+from teleop.recording import entities as ent
+from teleop.recording.recorder import (
     AsyncRecorder,
     LiveJoiner,
     Recorder,
@@ -41,8 +43,7 @@ from teleop.recording import (
     summarize_recording,
 )
 from teleop.scenario import parse_scenario
-from teleop.summary import summarize
-from teleop.telemetry import JointView, SiteTrace
+from teleop.site.loop import run_single
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
@@ -343,8 +344,8 @@ def test_recorder_embeds_a_blueprint_file(tmp_path: Path) -> None:
 
 
 def _cli(*argv: str) -> tuple[int, str]:
-    from teleop.cli import _Parser
-    from teleop.record_cli import register
+    from teleop.cli.main import _Parser
+    from teleop.cli.replay import register
 
     p = _Parser(prog="teleop")
     register(p.add_subparsers(dest="cmd", required=True, parser_class=_Parser))
@@ -387,7 +388,7 @@ def test_viewer_server_stops(tmp_path: Path) -> None:
 def operated(tmp_path_factory: pytest.TempPathFactory, plan: Plan) -> tuple[Path, JointView]:
     """The demo with its operator (a joint-space impedance hand) in the loop, recorded."""
     from master_site.operators import make_operator
-    from teleop.robot import Robot
+    from teleop.robot.arm import Robot
 
     hand = Robot(plan.scenario.s.robot.urdf, time_step_s=plan.dt_s)
     try:
@@ -401,7 +402,7 @@ def operated(tmp_path_factory: pytest.TempPathFactory, plan: Plan) -> tuple[Path
 
 
 def test_stored_scenario(operated: tuple[Path, JointView], tmp_path: Path) -> None:
-    from teleop.recording import scenario_text_of, stored_scenario
+    from teleop.recording.recorder import scenario_text_of, stored_scenario
 
     path, _ = operated
     st = stored_scenario(path)
@@ -417,7 +418,7 @@ def test_stored_scenario(operated: tuple[Path, JointView], tmp_path: Path) -> No
 
 def test_operator_trace_is_the_recorded_tau_h(operated: tuple[Path, JointView],
                                               plan: Plan) -> None:
-    from teleop.recording import operator_trace_of
+    from teleop.recording.recorder import operator_trace_of
 
     path, view = operated
     t, tau = operator_trace_of(path)
@@ -435,7 +436,7 @@ def _replay_plan(trace: Path, **more: Any) -> Plan:
 
 def _replay(pl: Plan) -> JointView:
     from master_site.operators import make_operator
-    from teleop.robot import Robot
+    from teleop.robot.arm import Robot
 
     hand = Robot(pl.scenario.s.robot.urdf, time_step_s=pl.dt_s)
     try:
@@ -461,7 +462,7 @@ def test_replay_operator_from_a_recording(operated: tuple[Path, JointView]) -> N
 def test_replay_from_a_recording_errors(operated: tuple[Path, JointView], tmp_path: Path,
                                         plan: Plan) -> None:
     from teleop.errors import ConfigError
-    from teleop.recording import operator_trace_of, stored_scenario
+    from teleop.recording.recorder import operator_trace_of, stored_scenario
 
     with pytest.raises(ConfigError, match="no such recording"):
         operator_trace_of(tmp_path / "missing.rrd")
@@ -507,7 +508,7 @@ def test_viewer_server_hold_stops_on_sigint_or_timeout() -> None:
 def test_dashboard_blueprint() -> None:
     import rerun.blueprint as rrb
 
-    from teleop.recording import dashboard_blueprint
+    from teleop.recording.recorder import dashboard_blueprint
 
     assert isinstance(dashboard_blueprint(), rrb.Blueprint)
     assert isinstance(dashboard_blueprint("stability"), rrb.Blueprint)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from teleop.report import warnings
+from teleop.cli.console import warnings
 
 
 def summary(age_over: int = 0, miss_m: float | None = None) -> dict:

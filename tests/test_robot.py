@@ -10,7 +10,7 @@ import pybullet as p
 import pytest
 
 from teleop.errors import ConfigError
-from teleop.robot import ASSETS_DIR, Robot, resolve_urdf
+from teleop.robot.arm import ASSETS_DIR, Robot, resolve_urdf
 
 # planar2.urdf: M = [[a + 2 b cos q2, d + b cos q2], [d + b cos q2, d]] with
 # a = m1 lc1^2 + I1 + m2 (l1^2 + lc2^2) + I2, b = m2 l1 lc2, d = m2 lc2^2 + I2.

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from teleop import sweep as sw
 from teleop.errors import ConfigError
+from teleop.lab import sweep as sw
 from teleop.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,7 +224,7 @@ def _png_size(p: Path) -> tuple[int, int]:
 
 
 def test_report_draws_every_figure_kind_from_a_results_folder(tmp_path: Path) -> None:
-    from teleop import report_cli as rc
+    from teleop.lab import report as rc
 
     s = spec(tmp_path, BASE + """
 [grid]
@@ -283,7 +283,7 @@ def test_report_draws_every_figure_kind_from_a_results_folder(tmp_path: Path) ->
 
 def test_report_rejects_an_unknown_figure_kind(tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    from teleop import report_cli as rc
+    from teleop.lab import report as rc
 
     s = spec(tmp_path, BASE)
     calls: list[str] = []
@@ -346,7 +346,7 @@ def test_real_sweep_two_jobs_then_resume_then_dask(tmp_path: Path) -> None:
     assert [r["trajectory_digest"] for r in rows_d] == [r["trajectory_digest"] for r in rows]
     assert not any((tmp_path / "dask" / "cells").glob("*/recording.rrd"))
     # and the report of the real results
-    from teleop import report_cli as rc
+    from teleop.lab import report as rc
 
     md = rc.make_report(out)
     assert md.is_file() and len(list((md.parent / "img").glob("*.png"))) >= 2
@@ -366,12 +366,12 @@ def test_uncertified_cell_is_refused_unless_allowed(tmp_path: Path) -> None:
 
 def test_cli_sweep_list_and_bad_spec(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                      capsys: pytest.CaptureFixture[str]) -> None:
-    import teleop.cli as cli
-    from teleop import report_cli
+    import teleop.cli.main as cli
+    from teleop.lab import report as report_cli
 
     orig = cli._register_extra
 
-    def extra(sub: Any) -> None:  # until teleop.report_cli is in cli._register_extra
+    def extra(sub: Any) -> None:  # until teleop.lab.report is in cli._register_extra
         orig(sub)
         if "sweep" not in sub.choices:
             report_cli.register(sub)
@@ -402,7 +402,7 @@ def test_parallel_cells_do_not_poll_while_they_wait(tmp_path: Path, monkeypatch:
 
 
 def test_lockstep_spin_setting(monkeypatch: pytest.MonkeyPatch) -> None:
-    from teleop.clock import LOCKSTEP_SPIN_ENV, LOCKSTEP_SPIN_S, lockstep_spin_s
+    from teleop.site.clock import LOCKSTEP_SPIN_ENV, LOCKSTEP_SPIN_S, lockstep_spin_s
 
     monkeypatch.delenv(LOCKSTEP_SPIN_ENV, raising=False)
     assert lockstep_spin_s() == LOCKSTEP_SPIN_S

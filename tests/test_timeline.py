@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from teleop import timeline
+from teleop.net import timeline
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

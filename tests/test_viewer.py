@@ -36,7 +36,7 @@ from typing import Any
 import pytest
 from rerun.chunk import RrdReader
 
-from teleop import entities as ent
+from teleop.recording import entities as ent
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
@@ -174,7 +174,7 @@ def test_live_run_draws_error_bands_in_a_browser(tmp_path: Path, spawned: list[T
     import rerun as rr
 
     import dashboards
-    from teleop.recording import ViewerServer
+    from teleop.recording.recorder import ViewerServer
 
     srv = ViewerServer(log_path=tmp_path / "server.log")
     bp: Any = None
@@ -284,7 +284,7 @@ def test_headless_spawn_does_not_hang(tmp_path: Path, spawned: list[Teleop]) -> 
 
 
 def test_saved_recording_of_a_real_run(tmp_path: Path, spawned: list[Teleop]) -> None:
-    from teleop.recording import (
+    from teleop.recording.recorder import (
         operator_trace_of,
         read_recording,
         scenario_text_of,
@@ -364,7 +364,7 @@ def test_rerun_from_a_recording_and_replay_its_operator(tmp_path: Path,
     assert out["orig"]["ticks"] == out["from"]["ticks"] == out["replay"]["ticks"] == 1500
     assert out["from"]["trajectory_digest"] == out["orig"]["trajectory_digest"]
     assert out["replay"]["trajectory_digest"] == out["orig"]["trajectory_digest"]
-    from teleop.recording import stored_scenario
+    from teleop.recording.recorder import stored_scenario
 
     again = stored_scenario(tmp_path / "again.rrd")
     assert again.text == text and again.name == "demo"

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from teleop import wire
+from teleop.net import wire
 
 RUN = "run-1"
 TOK = "secret"

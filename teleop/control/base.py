@@ -14,7 +14,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from teleop.control.proxy import Proxy, ProxyState
-from teleop.theory.gains import Gains, Site, SiteGains, Vec
+from teleop.net.roles import Site
+from teleop.theory.gains import Gains, SiteGains, Vec
 
 CONTROLLER_TYPES = ("didi", "didi-direct", "p+d", "pd+d")
 

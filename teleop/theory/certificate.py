@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from teleop.net.roles import SITES, Site, other
 from teleop.theory.constants import RobotConstants
-from teleop.theory.gains import SITES, Gains, Site, Vec, other
+from teleop.theory.gains import Gains, Vec
 
 #: Relative tolerance for a condition met with equality (the default K0 makes Kbar exactly 0).
 REL_TOL = 1e-9

@@ -103,9 +103,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import NonlinearConstraint, differential_evolution, minimize
 
+from teleop.net.roles import SITES, Site
 from teleop.theory.certificate import Certificate, CertificateInputs, certify
 from teleop.theory.constants import RobotConstants
-from teleop.theory.gains import SITES, Gains, Site, SiteGains
+from teleop.theory.gains import Gains, SiteGains
 
 Arr = npt.NDArray[np.float64]
 

@@ -10,18 +10,13 @@ paper (Sections III-A, III-B): ``sigma``, ``sigma_hat``, ``P`` (P_i), ``P_hat``,
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from teleop.net.roles import Site
+
 Vec = npt.NDArray[np.float64]
-Site = Literal["master", "slave"]
-SITES: tuple[Site, Site] = ("master", "slave")
-
-
-def other(site: Site) -> Site:
-    return "slave" if site == "master" else "master"
 
 
 @dataclass(frozen=True)

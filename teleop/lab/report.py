@@ -166,7 +166,7 @@ class Report:
     """One results folder: its index, rows and series, and the figure settings."""
 
     def __init__(self, results: str | Path) -> None:
-        from teleop.sweep import Results, load_rows
+        from teleop.lab.sweep import Results, load_rows
 
         self.dir = Path(results)
         if self.dir.is_file():
@@ -855,7 +855,7 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from teleop.sweep import add_sweep_parser
+    from teleop.lab.sweep import add_sweep_parser
 
     add_sweep_parser(sub)
     r = sub.add_parser("report", help="markdown tables and PNG figures of a sweep's results")

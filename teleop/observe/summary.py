@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from teleop.observe.telemetry import Arr, JointView
 from teleop.plan import Plan
-from teleop.telemetry import Arr, JointView
 from teleop.theory.lyapunov import V_theorem1, V_theorem2
 
 #: slack on V(t) <= bound: V is evaluated at ticks and V2 by a rectangle rule

@@ -85,8 +85,8 @@ from typing import Any
 import numpy as np
 
 from teleop import __version__
-from teleop.clock import LOCKSTEP_SPIN_ENV
 from teleop.errors import ConfigError
+from teleop.site.clock import LOCKSTEP_SPIN_ENV
 
 SPEC_KEYS = ("base", "name", "title", "description", "seeds", "duration_s", "allow_uncertified",
              "keep_recordings", "series_rate_hz", "timeout_s", "set", "grid", "scale", "cells",
@@ -174,7 +174,7 @@ def _relpaths(values: dict[str, Any], root: Path) -> dict[str, Any]:
 def _named_robot(key: str, value: str) -> bool:
     if key != "robot.urdf":
         return False
-    from teleop.robot import SHIPPED
+    from teleop.robot.arm import SHIPPED
 
     return value in SHIPPED or not value.endswith(".urdf")
 
@@ -732,10 +732,10 @@ def analyse(rrd: Path, claim_toml: Path | None,
             series_rate_hz: float = DEFAULT_SERIES_RATE_HZ) -> tuple[dict[str, Any],
                                                                       dict[str, np.ndarray]]:
     """Metrics at full rate and a down-sampled series from a cell's recording."""
+    from teleop.observe.summary import bound_series, lyapunov_series
     from teleop.plan import make_plan
-    from teleop.recording import read_recording
+    from teleop.recording.recorder import read_recording
     from teleop.scenario import load_scenario
-    from teleop.summary import bound_series, lyapunov_series
 
     data = read_recording(rrd)
     view = data.view()

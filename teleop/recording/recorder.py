@@ -10,7 +10,8 @@ a bounded queue that drops (and counts) rather than block a control loop.
 
 Lossless: Rerun's ``Scalars`` are float64 and the ``sim_time`` timeline is integer nanoseconds
 (``tick * dt_ns``, exact), with the integer ``tick`` timeline alongside; every SiteTrace column is
-stored exactly once (``teleop.entities`` names where), so ``read_recording`` gives back the same
+stored exactly once (``teleop.recording.entities`` names where), so ``read_recording`` gives
+back the same
 float64 columns and the same trajectory digest.
 """
 
@@ -41,10 +42,10 @@ import pyarrow as pa  # type: ignore[import-untyped]
 import rerun as rr
 
 from teleop import __version__
-from teleop import entities as ent
 from teleop.errors import ConfigError
-from teleop.geometry import quat_x_to
-from teleop.telemetry import SCALAR_FIELDS, VEC_FIELDS, Arr, JointView, SiteTrace
+from teleop.observe.telemetry import SCALAR_FIELDS, VEC_FIELDS, Arr, JointView, SiteTrace
+from teleop.recording import entities as ent
+from teleop.robot.geometry import quat_x_to
 
 #: 3D joint poses per second of simulated time (the plots get every tick)
 WORLD_RATE_HZ = 50.0
@@ -743,7 +744,7 @@ class Recorder:
         self._send_joint(view, held[-1][1])
 
     def _send_joint(self, view: JointView, plan: Any) -> None:
-        from teleop.summary import V_REL_TOL, bound_series, lyapunov_series
+        from teleop.observe.summary import V_REL_TOL, bound_series, lyapunov_series
 
         dt = float(view.dt_s)
         m, s = view.master, view.slave
@@ -1272,11 +1273,11 @@ def read_recording(path: str | Path, *, recording_id: str | None = None) -> Reco
 
 
 def summarize_recording(data: RecordingData) -> dict[str, Any]:
-    """The run summary from the recording alone (``teleop.summary.summarize`` on the stored
+    """The run summary from the recording alone (``teleop.observe.summary.summarize`` on the stored
     scenario and the recovered telemetry), with ``recording``: what it was made from and how
     much of the run the file holds. Network and timing come from the live summary where the
     launcher stored one, else from the middleman's records and the tick periods."""
-    from teleop.summary import summarize
+    from teleop.observe.summary import summarize
 
     plan = data.plan()
     view = data.view()

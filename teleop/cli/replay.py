@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from teleop.entities import DASHBOARD_NAMES, DEFAULT_DASHBOARD
 from teleop.errors import ConfigError, TeleopError
+from teleop.recording.entities import DASHBOARD_NAMES, DEFAULT_DASHBOARD
 
 
 def dashboards_dir() -> Path | None:
@@ -80,7 +80,7 @@ def _check_recording(path: Path) -> None:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    from teleop.recording import free_port, has_display, rerun_cli_path
+    from teleop.recording.recorder import free_port, has_display, rerun_cli_path
 
     rrd = Path(a.recording)
     _check_recording(rrd)
@@ -136,7 +136,7 @@ def _web_url(grpc_port: int, web_port: int) -> str:
 
 
 def cmd_summarize(a: argparse.Namespace) -> int:
-    from teleop.recording import read_recording, summarize_recording
+    from teleop.recording.recorder import read_recording, summarize_recording
 
     rrd = Path(a.recording)
     _check_recording(rrd)
@@ -148,7 +148,7 @@ def cmd_summarize(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
-        from teleop.report import print_summary
+        from teleop.cli.console import print_summary
 
         print_summary(summary)
         _print_partial(summary["recording"])

@@ -38,9 +38,8 @@ from typing import Final, Literal, cast
 from pydantic import BaseModel, ConfigDict, Field
 
 from teleop.errors import ConfigError
+from teleop.net.roles import DIRECTIONS, Direction
 
-Direction = Literal["master_to_slave", "slave_to_master"]
-DIRECTIONS: Final[tuple[Direction, Direction]] = ("master_to_slave", "slave_to_master")
 ModelName = Literal["constant", "uniform", "normal", "pareto", "walk", "trace"]
 Clock = Literal["wall", "lockstep"]
 

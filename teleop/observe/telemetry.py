@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from teleop.theory.gains import Site
+from teleop.net.roles import Site
 
 Arr = npt.NDArray[np.float64]
 

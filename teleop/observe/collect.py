@@ -9,10 +9,10 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from teleop import link, wire
+from teleop.net import link, wire
+from teleop.observe.summary import summarize
+from teleop.observe.telemetry import JointView, SiteTrace, decode_tele
 from teleop.plan import Plan
-from teleop.summary import summarize
-from teleop.telemetry import JointView, SiteTrace, decode_tele
 
 DIRS = ("master_to_slave", "slave_to_master")
 
@@ -30,7 +30,7 @@ class Collector:
         self.rec = recorder
         self.joiner: Any = None
         if recorder is not None:
-            from teleop.recording import LiveJoiner
+            from teleop.recording.recorder import LiveJoiner
 
             self.joiner = LiveJoiner(plan.dt_s)
         keys = link.Keys(run_id)

@@ -33,8 +33,8 @@ from typing import Any, Final, Literal
 
 import zenoh
 
-from teleop import wire
 from teleop.errors import ConfigError
+from teleop.net import wire
 
 Mode = Literal["peer", "client", "router"]
 PriorityName = Literal[

@@ -112,7 +112,7 @@ def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:
         return
     if a.scenario is not None:
         raise ConfigError("teleop run: give a scenario file or --from RUN.rrd, not both")
-    from teleop.recording import stored_scenario
+    from teleop.recording.recorder import stored_scenario
 
     st = stored_scenario(src)
     a.scenario = str(st.write(work))
@@ -146,7 +146,7 @@ def make_recorder(a: argparse.Namespace, plan: Any, run_id: str, role: str) -> A
     """A Recorder for the sinks asked for, or None (no recording: nothing is imported)."""
     if not (a.save or a.viewer or a.spawn or a.serve):
         return None
-    from teleop.recording import Recorder, dashboard_blueprint
+    from teleop.recording.recorder import Recorder, dashboard_blueprint
 
     rec = Recorder(run_id=run_id, recording_id=a.recording_id or run_id, role=role,
                    save=a.save, viewer=a.viewer, spawn=a.spawn,
@@ -191,9 +191,9 @@ def check_certified(plan: Any, *, allow: bool) -> None:
 def site_main(role: str, argv: list[str] | None,
               make_agent: Callable[[Any, Any, bool], Any]) -> int:
     """Entry of ``python -m master_site`` / ``python -m slave_site``."""
-    from teleop.cli import _Parser
-    from teleop.link import install_signal_handlers
-    from teleop.site import SiteOptions, run_site
+    from teleop.cli.main import _Parser
+    from teleop.net.link import install_signal_handlers
+    from teleop.site.process import SiteOptions, run_site
 
     p = _Parser(prog=f"python -m {role}_site", description=f"the {role} site process")
     add_scenario_args(p)
@@ -292,14 +292,14 @@ def stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from teleop.collect import Collector
-    from teleop.link import free_port, open_session, wait_ready_file
+    from teleop.net.link import free_port, open_session, wait_ready_file
+    from teleop.observe.collect import Collector
 
     apply_zenoh_config(a)
     if a.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise ConfigError("--gui needs a display (DISPLAY or WAYLAND_DISPLAY is not set); "
                           "on a headless host use --serve to watch in a browser")
-    from teleop.clock import lockstep_spin_s
+    from teleop.site.clock import lockstep_spin_s
 
     lockstep_spin_s()  # the sites read it from the environment: a bad value fails here, once
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
@@ -357,7 +357,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     if a.summary_json:
         Path(a.summary_json).write_text(json.dumps(summary, indent=2))
     if not a.quiet:
-        from teleop.report import print_summary
+        from teleop.cli.console import print_summary
 
         print_summary(summary)
     hold_viewer(rec)
@@ -389,7 +389,7 @@ def _wait_ready(c: Child, wait_ready_file: Any) -> None:
 def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threading.Event, *,
                quiet: bool) -> int:
     """Wait for the sites to finish; stop everything when one crashes or the user interrupts."""
-    from teleop.report import Progress
+    from teleop.cli.console import Progress
 
     total = plan.scenario.s.run.n_ticks
     prog = Progress(total, enabled=not quiet and sys.stderr.isatty())
@@ -422,8 +422,8 @@ def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threadin
 
 def cmd_watch(a: argparse.Namespace) -> int:
     """Observe a run started by hand: collect both sites' telemetry, print the summary."""
-    from teleop.collect import Collector
-    from teleop.link import install_signal_handlers, open_session
+    from teleop.net.link import install_signal_handlers, open_session
+    from teleop.observe.collect import Collector
 
     apply_zenoh_config(a)
     plan = load_plan(a)
@@ -445,7 +445,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
                     raise PeerLost(f"no start within {a.start_timeout_s:.0f} s: is the middleman "
                                    f"running with --observers 1 at {connect}?")
                 if started and prog is None:
-                    from teleop.report import Progress
+                    from teleop.cli.console import Progress
 
                     prog = Progress(plan.scenario.s.run.n_ticks,
                                     enabled=not a.quiet and sys.stderr.isatty())
@@ -464,7 +464,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
     if a.summary_json:
         Path(a.summary_json).write_text(json.dumps(summary, indent=2))
     if not a.quiet:
-        from teleop.report import print_summary
+        from teleop.cli.console import print_summary
 
         print_summary(summary)
     hold_viewer(rec)

@@ -145,8 +145,8 @@ def _register_extra(sub: Any) -> None:
     """Subcommands that live in their own modules (they import more)."""
     import importlib
 
-    for mod in ("teleop.design_cli", "teleop.run_cli", "teleop.record_cli",
-                "teleop.report_cli"):
+    for mod in ("teleop.cli.design", "teleop.cli.run", "teleop.cli.replay",
+                "teleop.lab.report"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

@@ -11,11 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from teleop.engine import Agent, NoAgent, ReleaseBuffer, SiteEngine
+from teleop.net.roles import SITES, Site, other
+from teleop.observe.telemetry import JointView
 from teleop.plan import Plan
-from teleop.robot import Robot
-from teleop.telemetry import JointView
-from teleop.theory.gains import SITES, Site, other
+from teleop.robot.arm import Robot
+from teleop.site.engine import Agent, NoAgent, ReleaseBuffer, SiteEngine
 
 
 def delay_ticks(delay_s: float, dt_s: float) -> int:

@@ -108,7 +108,7 @@ def _check_args(a: argparse.Namespace) -> None:
 
 def _robot_facts(urdf: str, need_gravity: bool) -> tuple[int, float, float, str]:
     """(n, default speed bound, gravity bound, robot name) from the URDF."""
-    from teleop.robot import Robot
+    from teleop.robot.arm import Robot
     from teleop.theory.constants import sampling_box
 
     with Robot(urdf, gravity=True) as rb:
@@ -148,15 +148,15 @@ def scenario_text(d: Design, urdf: str, *, note: str = "") -> str:
 
 def _urdf_for_scenario(spec: str) -> str:
     """A shipped name stays a name; a file becomes an absolute path (valid from any folder)."""
-    from teleop.robot import SHIPPED, resolve_urdf
+    from teleop.robot.arm import SHIPPED, resolve_urdf
 
     return spec if spec in SHIPPED else str(resolve_urdf(spec))
 
 
 def cmd_design(a: argparse.Namespace) -> int:
-    from teleop.cli import certificate_report, print_certificate
+    from teleop.cli.main import certificate_report, print_certificate
     from teleop.plan import make_plan
-    from teleop.robot_constants import constants_for
+    from teleop.robot.constants import constants_for
     from teleop.scenario import parse_scenario
 
     _check_args(a)

@@ -18,10 +18,11 @@ import numpy as np
 
 from teleop.control.base import Didi, Observation, Remote, make_controller
 from teleop.control.proxy import ProxyState
+from teleop.net.roles import Site, other
+from teleop.observe.telemetry import TraceBuffer
 from teleop.plan import Plan
-from teleop.robot import Robot
-from teleop.telemetry import TraceBuffer
-from teleop.theory.gains import Site, Vec, other
+from teleop.robot.arm import Robot
+from teleop.theory.gains import Vec
 from teleop.theory.lyapunov import V2Accumulator
 
 

@@ -29,16 +29,16 @@ from typing import Any
 
 import numpy as np
 
-from teleop import link, wire
-from teleop.clock import Pacer, lockstep_spin_s
 from teleop.control.base import Remote
-from teleop.engine import Agent, ReleaseBuffer, SiteEngine
 from teleop.errors import PeerLost, TeleopError
+from teleop.net import link, wire
+from teleop.net.roles import Site, other
+from teleop.net.timeline import timeline
+from teleop.observe.telemetry import encode_tele
 from teleop.plan import Plan
-from teleop.robot import Robot
-from teleop.telemetry import encode_tele
-from teleop.theory.gains import Site, other
-from teleop.timeline import timeline
+from teleop.robot.arm import Robot
+from teleop.site.clock import Pacer, lockstep_spin_s
+from teleop.site.engine import Agent, ReleaseBuffer, SiteEngine
 
 TELE_BATCH = 100  # ticks per telemetry batch
 START_TIMEOUT_S = 60.0  # waiting for the middleman's start

@@ -15,7 +15,7 @@ import os
 import pathlib
 import tempfile
 
-from teleop.robot import Robot, resolve_urdf
+from teleop.robot.arm import Robot, resolve_urdf
 from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_constants
 
 # Bump when the estimation method changes, so stale cached numbers are not reused.
@@ -58,7 +58,7 @@ def constants_for(
     refine: int = 8,
     use_cache: bool = True,
 ) -> RobotConstants:
-    """Constants of the robot `urdf_spec` (see `teleop.robot.resolve_urdf`) over its joint box.
+    """Constants of the robot `urdf_spec` (see `teleop.robot.arm.resolve_urdf`) over its joint box.
 
     A cache hit returns in milliseconds; a miss builds a Robot (no gravity: it does not enter M)
     and runs `estimate_constants` (about 2 s for the iiwa or the panda at 2000 samples).

@@ -1,0 +1,1 @@
+"""The Rerun room: the viewer process, the recording writer and the reader of recordings."""

@@ -1,0 +1,1 @@
+"""The site room: one site's tick (``engine``), its process loop, pacing and safe hold."""

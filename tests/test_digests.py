@@ -1,0 +1,69 @@
+"""Trajectory digests pinned: a change that is not meant to alter any trajectory keeps them all.
+
+Every shipped scenario, every bench scenario and one scenario per controller type, 2 s in
+lockstep (the wall-clock bench scenarios pinned on the lockstep clock, the deterministic one).
+Recorded from three-process ``teleop run`` before the restructure of issue 13; the in-process
+loop replays the middleman's seeded decisions and must give the same digest, and two of them are
+checked through the three real processes as well. A change that alters trajectories on purpose
+re-pins them here in the same commit and says why.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+from helpers import ROOT, run_summary
+
+from teleop.plan import make_plan
+from teleop.scenario import load_scenario
+
+sys.path.insert(0, str(ROOT / "bench"))
+from _bare import run_bare  # noqa: E402
+
+DURATION_S = 2.0
+PINNED = {
+    "scenarios/demo.toml":
+        "8ed4b556526fe1079402f17c20c7686b34fd86fdd4aadc34777da54af3b55fb8",
+    "scenarios/iiwa_free.toml":
+        "d5623c24b98560ee02926341631e4e57d511ef89d9e1ab1449e6088d2b190125",
+    "scenarios/iiwa_wall.toml":
+        "9f8b23725ef19c889fbe66929d6bb216bf63528553d08c52d8dab2ac50160d62",
+    "scenarios/planar2_jitter_loss.toml":
+        "9c1208b5ba94b8e93a43a6c4810b0e8e6335a76ef1d3f02fb900591d377332f8",
+    "scenarios/planar2_varying_delay.toml":
+        "db04c806e080886e662e5471b02980dc12e6d3ab072636fa97527a51b6804f38",
+    "scenarios/planar2_wall.toml":
+        "e61ce299b71804311e557892f9039f556d29237982d6593ed7208c8d62ffe65c",
+    "bench/scenarios/iiwa_const20ms.toml":
+        "c11a51e847e7b0f81726baaa282d461b7937edd71007e3f83019fc09ca256f2c",
+    "bench/scenarios/planar2_const0.toml":
+        "35fd3575a54014ae60ad36b28bb3aa14b06513648fdf1fa454c9e8d6d0a75792",
+    "bench/scenarios/planar2_const1ms.toml":
+        "35fd3575a54014ae60ad36b28bb3aa14b06513648fdf1fa454c9e8d6d0a75792",
+    "bench/scenarios/planar2_const20ms.toml":
+        "eaf14863a737a57594beb69e86df7d422dc41e586d30cd63b3f7005f0d58dd5b",
+    "bench/scenarios/planar2_walk_wall.toml":
+        "8ed4b556526fe1079402f17c20c7686b34fd86fdd4aadc34777da54af3b55fb8",
+    "tests/scenarios/ctrl_didi_direct.toml":
+        "c8b5819f189be1dfd4d82cc9033f5d9275d31d4613cb66b846a6766a1788fbb9",
+    "tests/scenarios/ctrl_pd.toml":
+        "bc964d2e96086333de8b5ae6b0208d2740d87ea8fa2d38ea3bd9a3034b53ca5b",
+    "tests/scenarios/ctrl_pdd.toml":
+        "55132e565d4dfe278a624957a10fa82d60a3dcbf523f503dd8f53ba1df2ae844",
+}
+
+
+@pytest.mark.parametrize("scenario", sorted(PINNED))
+def test_in_process_loop_keeps_the_pinned_digest(scenario):
+    ls = load_scenario(ROOT / scenario, {"run.duration_s": DURATION_S, "run.clock": "lockstep"})
+    assert run_bare(make_plan(ls)).digest == PINNED[scenario]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["scenarios/demo.toml", "scenarios/planar2_jitter_loss.toml",
+                                      "tests/scenarios/ctrl_pdd.toml"])
+def test_three_processes_keep_the_pinned_digest(tmp_path, scenario):
+    s = run_summary(tmp_path, ROOT / scenario, "--duration", str(DURATION_S), "--clock",
+                    "lockstep", "--allow-uncertified")
+    assert s["trajectory_digest"] == PINNED[scenario]
