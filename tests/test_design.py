@@ -189,17 +189,17 @@ def test_no_independent_search_beats_it(designed: tuple[dict[str, Any], Path],
 
 def test_relaxation_is_global(spec: DesignSpec) -> None:
     """Stage 1 against a dense random search of its four variables and other DE seeds."""
-    from teleop.theory import design as mod
+    from teleop.theory.design import problem, relax
 
     rx = relaxation(spec)
-    inner = replace(spec, margin=spec.margin / mod._SAFETY,
-                        sampled_margin=spec.sampled_margin / mod._SAFETY)
-    b = np.array(mod._relax_bounds(inner))
+    inner = replace(spec, margin=spec.margin / problem._SAFETY,
+                    sampled_margin=spec.sampled_margin / problem._SAFETY)
+    b = np.array(relax._relax_bounds(inner))
     rng = np.random.default_rng(0)
     best = -math.inf
     for _ in range(4):
         y = b[:, :1] + (b[:, 1:] - b[:, :1]) * rng.random((4, 250_000))
-        f, c = mod._relax_eval(inner, y)
+        f, c = relax._relax_eval(inner, y)
         feas = np.all(c >= 0, axis=0)
         best = max(best, float(np.exp(-np.min(f[feas]))))
     assert best <= rx.J * (1 + 1e-9)
@@ -230,7 +230,7 @@ def test_infeasible_names_the_binding_condition(capsys: pytest.CaptureFixture[st
 
 
 def test_torque_limit_is_a_constraint(spec: DesignSpec) -> None:
-    from teleop.theory import design as mod
+    from teleop.theory.design import problem
 
     tight = design(replace(spec, torque_max_nm=5.0))
     assert not tight.feasible and tight.binding == ["torque"]
@@ -238,7 +238,7 @@ def test_torque_limit_is_a_constraint(spec: DesignSpec) -> None:
     ok = design(replace(spec, torque_max_nm=35.0))
     assert ok.feasible and any("torque" in b for b in ok.binding)
     g = ok.gains
-    rb = mod._robot_side(ok.spec, np.array(g["sigma"]), np.array(g["P"]), np.array(g["mu"]),
+    rb = problem._robot_side(ok.spec, np.array(g["sigma"]), np.array(g["P"]), np.array(g["mu"]),
                          np.array(g["psi"]), g["sigma_hat"] / g["zeta"])
     assert float(rb.torque) <= 35.0
     cert = certify(ok.to_gains(2), certificate_inputs(ok.spec, 2))
