@@ -79,5 +79,6 @@ def make_plan(ls: LoadedScenario, *, constants: dict[Site, RobotConstants] | Non
     inputs = CertificateInputs(
         constants=constants, dbar=dbar, tau_h_max=sc.operator.tau_max_nm,
         tau_e_max=sc.environment.tau_max_nm, q0=q0, dt_s=sc.run.dt_s, qdot_max=vbar, M0=M0,
+        physics_substeps=sc.run.physics_substeps,
     )
     return Plan(ls, info, constants, gains, q0, dbar, vbar, inputs, certify(gains, inputs))

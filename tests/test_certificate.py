@@ -61,8 +61,12 @@ def test_hand_checked_feasible_example():
     assert c.feasible
     r_A = math.sqrt(3 * 2 / (2 * 2 * c.kappa * 1))
     assert c.r_A == pytest.approx(r_A, rel=1e-12)
-    assert c.r_A_paper == pytest.approx(math.sqrt(2 / (2 * c.kappa)), rel=1e-12)
-    assert c.r_A / c.r_A_paper == pytest.approx(math.sqrt(1.5), rel=1e-12)  # erratum 1
+    # the printed radii take the printed kappa (issue 11, item 4)
+    assert c.kappa_paper != c.kappa
+    assert c.r_A_paper == pytest.approx(math.sqrt(2 / (2 * c.kappa_paper)), rel=1e-12)
+    # erratum 1: sqrt(3/2) at equal kappa
+    assert c.r_A / c.r_A_paper == pytest.approx(
+        math.sqrt(1.5 * c.kappa_paper / c.kappa), rel=1e-12)
     assert c.V0 == 0.0 and c.r_I == pytest.approx(c.r_A, rel=1e-12)
 
 
@@ -74,7 +78,8 @@ def test_V0_and_r_I_with_initial_offset():
     V0 = (0.2 ** 2 * 0.5 * 2 ** 2 + 2 / 2) * d2
     assert c.V0 == pytest.approx(V0, rel=1e-12)
     assert c.r_I == pytest.approx(math.sqrt(6 / 2 * (V0 + 2 / (4 * c.kappa))), rel=1e-12)
-    assert c.r_I_paper == pytest.approx(math.sqrt(4 / 2 * (V0 + 2 / (4 * c.kappa))), rel=1e-12)
+    assert c.r_I_paper == pytest.approx(math.sqrt(4 / 2 * (V0 + 2 / (4 * c.kappa_paper))),
+                                        rel=1e-12)
 
 
 def test_long_delay_rejected_and_failing_condition_named():

@@ -6,6 +6,11 @@ joints. ``Ptil`` couples three error vectors; with diagonal gains it is a 3x3 fo
 
 The paper's conditions exactly as printed (eq. 44, 46, 48, 50, 59, 60) are evaluated side by side:
 erratum 5 makes them accept gains at any delay, and the user must be able to see that.
+
+Beside the theorems the certificate reports what their bound implies and what it costs
+(docs/theory.md): the speed premise of the sampled check (``teleop.theory.bounds``), the tight
+radii, the drag and r_lin of the frozen linear loop (``teleop.theory.linear``), and the sampled
+check itself with the physics substeps (``teleop.theory.sampled``).
 """
 
 from __future__ import annotations
@@ -18,8 +23,14 @@ from typing import Any
 import numpy as np
 
 from teleop.net.roles import SITES, Site, other
+from teleop.theory import linear
+from teleop.theory.bounds import V_bar, speed_bound, tight_radii, tight_weight
 from teleop.theory.constants import RobotConstants
 from teleop.theory.gains import Gains, Vec
+from teleop.theory.sampled import SampledCheck, check_site
+
+__all__ = ["Certificate", "CertificateInputs", "Condition", "SampledCheck", "SpeedCheck",
+           "certify", "default_K0", "sampled_check"]
 
 #: Relative tolerance for a condition met with equality (the default K0 makes Kbar exactly 0).
 REL_TOL = 1e-9
@@ -51,20 +62,16 @@ def _diag_condition(name: str, lhs: Vec, rhs: Vec, *, strict: bool, equation: st
 
 
 @dataclass(frozen=True)
-class SampledCheck:
-    """Semi-implicit Euler stability of the robot loop at the control rate (THEORY.md)."""
+class SpeedCheck:
+    """The speed premise of the sampled check against what V's bound implies (bounds.py)."""
 
     site: Site
-    value: float  # b dt/m + k dt^2/(2m); stable iff 0 < b dt/m and value < 2
-    damping: float  # b
-    stiffness: float  # k
-    mass: float  # m = lambda_1
-    dt_s: float
-    qdot_max: float
+    v_bound: float  # sqrt(2 Vbar (1/lambda_1 + sigma^2/p_i)): ||q_i'|| never exceeds it
+    qdot_max: float  # the sampled check's premise ||q_i'|| <= qdot_max
 
     @property
     def ok(self) -> bool:
-        return self.damping > 0.0 and self.value < 2.0
+        return self.v_bound <= self.qdot_max
 
 
 @dataclass(frozen=True)
@@ -78,7 +85,9 @@ class CertificateInputs:
     q0: Mapping[Site, Vec]
     dt_s: float
     qdot_max: Mapping[Site, float]
-    M0: Mapping[Site, Vec] | None = None  # M_i(q_i(0)) (n x n); Theorem 1's V0 needs it
+    M0: Mapping[Site, Vec] | None = None  # M_i(q_i(0)) (n x n); Theorem 1's V0 and r_lin
+    physics_substeps: int = 1  # physics steps per control period, the torque held (sampled.py)
+    sampled_rho_margin: float = 0.0  # substeps > 1: the sampled verdict is rho < 1 - margin
 
 
 @dataclass(frozen=True)
@@ -101,6 +110,13 @@ class Certificate:
     sampled: dict[str, SampledCheck]
     K0: dict[str, list[float]]
     notes: list[str] = field(default_factory=list)
+    speed: dict[str, SpeedCheck] | None = None  # None for the baselines
+    w_tight: float = math.inf  # ||q_m - q_s||^2 <= w_tight V (bounds.tight_weight)
+    r_I_tight: float = math.inf
+    r_A_tight: float = math.inf
+    drag_nms: float | None = None  # linear.drag_nms; None for the baselines
+    r_lin: float | None = None  # linear.r_lin; None without M0 or for other than didi
+    r_lin_at: dict[str, float] = field(default_factory=dict)  # where r_lin is attained
 
     @property
     def feasible(self) -> bool:
@@ -115,6 +131,23 @@ class Certificate:
     @property
     def sampled_ok(self) -> bool:
         return all(s.ok for s in self.sampled.values())
+
+    @property
+    def speed_ok(self) -> bool | None:
+        """Both sites' speed bounds within qdot_max (None for the baselines: no V)."""
+        if self.speed is None:
+            return None
+        return all(c.ok for c in self.speed.values())
+
+    @property
+    def sampled_conditional(self) -> bool:
+        """The sampled verdict holds only while ||q'|| <= qdot_max, which the run checks: true
+        unless V's bound implies the speed premise (always true for the baselines)."""
+        return self.speed_ok is not True
+
+    def envelope_tight_sq(self, t: float) -> float:
+        """||q_m - q_s||^2 <= w_tight V_bound(t), valid at every t (docs/theory.md, 4)."""
+        return self.w_tight * self.V_bound(t)
 
     def envelope_sq(self, t: float) -> float:
         """Bound on ||q_m - q_s||^2 valid at every t (THEORY.md, corrected constants)."""
@@ -160,11 +193,22 @@ class Certificate:
             "r_A_paper": fin(self.r_A_paper),
             "sampled": {
                 s: {"value": c.value, "ok": c.ok, "damping": c.damping, "stiffness": c.stiffness,
-                    "mass": c.mass, "dt_s": c.dt_s, "qdot_max_rad_s": c.qdot_max}
+                    "mass": c.mass, "dt_s": c.dt_s, "qdot_max_rad_s": c.qdot_max,
+                    "substeps": c.substeps, "rho": fin(c.rho)}
                 for s, c in self.sampled.items()
             },
             "K0": self.K0,
             "notes": list(self.notes),
+            "speed": None if self.speed is None else {
+                s: {"v_bound_rad_s": fin(c.v_bound), "qdot_max_rad_s": c.qdot_max, "ok": c.ok}
+                for s, c in self.speed.items()},
+            "speed_ok": self.speed_ok,
+            "sampled_conditional": self.sampled_conditional,
+            "r_I_tight": fin(self.r_I_tight),
+            "r_A_tight": fin(self.r_A_tight),
+            "drag_nms": None if self.drag_nms is None else fin(self.drag_nms),
+            "r_lin": None if self.r_lin is None else fin(self.r_lin),
+            "r_lin_at": dict(self.r_lin_at),
         }
 
 
@@ -328,32 +372,17 @@ def _radii(V0: float, tau2: float, kappa: float, omega: float, p: float,
 
 
 def sampled_check(g: Gains, x: CertificateInputs) -> dict[str, SampledCheck]:
-    """THEORY.md "Sampled loop": freeze M and the proxy, linearize the robot loop at speed vbar.
+    """THEORY.md "Sampled loop", per site, with the physics substeps (``teleop.theory.sampled``)."""
+    return {s: check_site(s, g, x.constants[s], qdot_max=x.qdot_max[s], dt_s=x.dt_s,
+                          substeps=x.physics_substeps, rho_margin=x.sampled_rho_margin)
+            for s in SITES}
 
-    Every mode of M with mass m sees damping b and stiffness k; semi-implicit Euler on
-    m x'' = -b x' - k x is stable iff 0 < b dt/m and b dt/m + k dt^2/(2m) < 2. The worst mode has
-    m = lambda_1. With diagonal gains the largest eigenvalue of each gain is its largest entry.
-    """
-    out: dict[str, SampledCheck] = {}
-    dt = x.dt_s
-    for s in SITES:
-        sg = g.site(s)
-        con = x.constants[s]
-        v = x.qdot_max[s]
-        if g.type in ("didi", "didi-direct"):
-            K0 = float(np.max(sg.K0))
-            b = K0 + 3.0 * g.sigma * con.c * v * v + float(np.max(sg.D))
-            k = float(np.max(sg.P)) + g.sigma * (K0 + g.sigma * con.c * v * v)
-        elif g.type == "p+d":
-            b = float(np.max(sg.D))
-            k = float(np.max(sg.P))
-        else:  # pd+d
-            b = float(np.max(sg.K_v)) + float(np.max(sg.D))
-            k = float(np.max(sg.K_p)) + float(np.max(sg.P_eps))
-        m = con.lambda1
-        value = b * dt / m + k * dt * dt / (2.0 * m)
-        out[s] = SampledCheck(s, value, b, k, m, dt, v)
-    return out
+
+def _speed(g: Gains, x: CertificateInputs, Vbar: float, p: Mapping[Site, float]
+           ) -> dict[str, SpeedCheck]:
+    """bounds.speed_bound per site (docs/theory.md, section 1)."""
+    return {s: SpeedCheck(s, speed_bound(Vbar, x.constants[s].lambda1, g.sigma, p[s]),
+                          x.qdot_max[s]) for s in SITES}
 
 
 def certify(g: Gains, x: CertificateInputs) -> Certificate:
@@ -372,10 +401,17 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         p_prime = float(min(np.min(g.master.P), np.min(g.slave.P), np.min(g.P_hat)))
         V0 = initial_V_theorem2(g, x.q0["master"], x.q0["slave"])
         r_I, r_A = _radii(V0, tau2, kappa, omega, p_prime, 6.0, 1.5)  # erratum 1
-        # eq. 59-60 as printed (constant p'/4 of eq. 62), same kappa: they differ by sqrt(3/2)
-        r_Ip, r_Ap = _radii(V0, tau2, kappa, omega, p_prime, 4.0, 1.0)
+        # eq. 59-60 as printed: constant p'/4 of eq. 62 and the printed kappa (issue 11, 4)
+        r_Ip, r_Ap = _radii(V0, tau2, kappa_p, omega, p_prime, 4.0, 1.0)
+        w = tight_weight(g.master.P, g.slave.P, g.P_hat)
+        r_It, r_At = tight_radii(w, V0, tau2, kappa, omega)
+        p_i = {s: float(np.min(g.site(s).P)) for s in SITES}
+        speed = _speed(g, x, V_bar(V0, tau2, kappa, omega), p_i)
+        rl, rl_at = _r_lin(g, x)
         return Certificate("2", conds, conds_p, delta, delta_p, kappa, kappa_p, omega, p_prime,
-                           V0, tau2, r_I, r_A, r_Ip, r_Ap, dict(sampled), K0, notes)
+                           V0, tau2, r_I, r_A, r_Ip, r_Ap, dict(sampled), K0, notes,
+                           speed=dict(speed), w_tight=w, r_I_tight=r_It, r_A_tight=r_At,
+                           drag_nms=linear.drag_nms(g, x.dbar), r_lin=rl, r_lin_at=rl_at)
     if g.type == "didi-direct":
         conds = _theorem1(g, x)
         kappa = g.kappa
@@ -385,12 +421,31 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         r_I, r_A = _radii(V0, tau2, kappa, omega, p, 2.0, 0.5)  # eq. 25-26
         if max(x.dbar.values()) > 0:
             notes.append("Theorem 1 assumes no delay; the network of this scenario has delay.")
+        # V >= 1/2 d' P d with diagonal P: w = 2 max_k 1/P_k = 2/p, so tight = r_I, r_A
+        w = tight_weight(g.master.P)
+        r_It, r_At = tight_radii(w, V0, tau2, kappa, omega)
+        speed = _speed(g, x, V_bar(V0, tau2, kappa, omega), {s: p for s in SITES})
         return Certificate("1", conds, dict(conds), math.nan, math.nan, kappa, kappa, omega, p,
-                           V0, tau2, r_I, r_A, r_I, r_A, dict(sampled), K0, notes)
+                           V0, tau2, r_I, r_A, r_I, r_A, dict(sampled), K0, notes,
+                           speed=dict(speed), w_tight=w, r_I_tight=r_It, r_A_tight=r_At,
+                           drag_nms=linear.drag_nms(g, x.dbar))
     notes.append(f"{g.type} has no ISS certificate; only the sampled-loop check applies.")
     return Certificate("none", {}, {}, math.nan, math.nan, math.nan, math.nan, math.nan,
                        math.nan, math.nan, tau2, math.inf, math.inf, math.inf, math.inf,
                        dict(sampled), K0, notes)
+
+
+def _r_lin(g: Gains, x: CertificateInputs) -> tuple[float | None, dict[str, float]]:
+    """linear.r_lin at the start pose (None without the mass matrices or where it is not
+    finite: a loop the frozen linear model calls unstable has no steady error)."""
+    if x.M0 is None:
+        return None, {}
+    with np.errstate(all="ignore"):
+        try:
+            r, at = linear.r_lin(g, x.M0, x.dbar, x.tau_h_max, x.tau_e_max)
+        except np.linalg.LinAlgError:
+            return None, {}
+    return (r, at) if math.isfinite(r) else (None, {})
 
 
 def initial_V_theorem2(g: Gains, q0_m: Vec, q0_s: Vec) -> float:
