@@ -55,6 +55,7 @@ def test_certificate_reports_tight_radii_and_speed() -> None:
     assert d["speed"]["slave"] == {"v_bound_rad_s": pytest.approx(vb), "qdot_max_rad_s": 1.0,
                                    "ok": vb <= 1.0}
     assert d["speed_ok"] is (vb <= 1.0)
+    assert d["w_tight"] == pytest.approx(w) and d["r_A_tight"] == pytest.approx(c.r_A_tight)
     assert d["sampled_conditional"] is (vb > 1.0)
     # a speed premise V's bound implies: the sampled verdict is unconditional
     fast = certify(gains(), replace(inputs(q0m=q0m, q0s=q0s),
@@ -90,7 +91,8 @@ def _rot(a: float) -> np.ndarray:
     return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow),
+                                  pytest.param(2, marks=pytest.mark.slow)])
 def test_adversarial_runs_stay_inside_the_tight_envelope(seed: int) -> None:
     """Random bounded delays (jumps included), both inputs at their norm bounds rotating at the
     loop's worst frequency, a random start: V never above eq. 61, the error never above the

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -115,8 +116,9 @@ class Certificate:
     r_I_tight: float = math.inf
     r_A_tight: float = math.inf
     drag_nms: float | None = None  # linear.drag_nms; None for the baselines
-    r_lin: float | None = None  # linear.r_lin; None without M0 or for other than didi
-    r_lin_at: dict[str, float] = field(default_factory=dict)  # where r_lin is attained
+    # what linear.r_lin needs; computed on first use (a few seconds for a 7-joint arm)
+    lin_source: tuple[Gains, CertificateInputs] | None = field(default=None, repr=False,
+                                                               compare=False)
 
     @property
     def feasible(self) -> bool:
@@ -131,6 +133,20 @@ class Certificate:
     @property
     def sampled_ok(self) -> bool:
         return all(s.ok for s in self.sampled.values())
+
+    @cached_property
+    def _r_lin(self) -> tuple[float | None, dict[str, float]]:
+        return (None, {}) if self.lin_source is None else _r_lin(*self.lin_source)
+
+    @property
+    def r_lin(self) -> float | None:
+        """linear.r_lin at the start pose; None without M0 or for other than didi."""
+        return self._r_lin[0]
+
+    @property
+    def r_lin_at(self) -> dict[str, float]:
+        """Where r_lin is attained: omega_rad_s, d_m_s, d_s_s, mode."""
+        return dict(self._r_lin[1])
 
     @property
     def speed_ok(self) -> bool | None:
@@ -204,11 +220,12 @@ class Certificate:
                 for s, c in self.speed.items()},
             "speed_ok": self.speed_ok,
             "sampled_conditional": self.sampled_conditional,
+            "w_tight": fin(self.w_tight),
             "r_I_tight": fin(self.r_I_tight),
             "r_A_tight": fin(self.r_A_tight),
             "drag_nms": None if self.drag_nms is None else fin(self.drag_nms),
             "r_lin": None if self.r_lin is None else fin(self.r_lin),
-            "r_lin_at": dict(self.r_lin_at),
+            "r_lin_at": self.r_lin_at,
         }
 
 
@@ -407,11 +424,10 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         r_It, r_At = tight_radii(w, V0, tau2, kappa, omega)
         p_i = {s: float(np.min(g.site(s).P)) for s in SITES}
         speed = _speed(g, x, V_bar(V0, tau2, kappa, omega), p_i)
-        rl, rl_at = _r_lin(g, x)
         return Certificate("2", conds, conds_p, delta, delta_p, kappa, kappa_p, omega, p_prime,
                            V0, tau2, r_I, r_A, r_Ip, r_Ap, dict(sampled), K0, notes,
                            speed=dict(speed), w_tight=w, r_I_tight=r_It, r_A_tight=r_At,
-                           drag_nms=linear.drag_nms(g, x.dbar), r_lin=rl, r_lin_at=rl_at)
+                           drag_nms=linear.drag_nms(g, x.dbar), lin_source=(g, x))
     if g.type == "didi-direct":
         conds = _theorem1(g, x)
         kappa = g.kappa

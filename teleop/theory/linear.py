@@ -32,9 +32,11 @@ CArr = npt.NDArray[np.complex128]
 #: delays per direction on a GRID x GRID grid of [0, dbar_m] x [0, dbar_s] (issue 11, item 3)
 DELAY_GRID = 5
 #: frequency points per decade of the first scan, before the refinement around the peaks
-POINTS_PER_DECADE = 40
-#: grid points (over the delay grid) whose frequency is refined
-REFINE = 4
+POINTS_PER_DECADE = 30
+#: local maxima (over all delay pairs and modes) whose frequency is zoomed into
+REFINE = 12
+#: points of the fine grid between two neighbours of the first scan
+ZOOM = 64
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,22 +152,31 @@ def mode_amplitude(g: Gains, M: Mapping[Site, Arr], omega: Arr, d_m: float, d_s:
 
 def frequency_range(g: Gains, M: Mapping[Site, Arr], dbar: Mapping[Site, float]) -> tuple[
         float, float]:
-    """A range of omega (rad/s) that holds every time scale of the loop, widely."""
-    rates: list[float] = []
+    """A range of omega (rad/s) that holds every resonance and corner of the loop, widely.
+
+    Above the robots' own rates the error falls as 1/(lambda omega^2) (the torque drives a mass),
+    so the proxy's damping rate (Kh + Dh)/Mh, a real pole, sets no upper end; its stiffness rate
+    sqrt(a (P + Ph)/Mh) does (an underdamped proxy could resonate there). The static end is
+    nearly flat below 1e-2 of the slowest rate (r_lin adds one point far below it).
+    """
+    slow: list[float] = []
+    fast: list[float] = []
     for site in SITES:
         sg = g.site(site)
         lam = np.linalg.eigvalsh(np.asarray(M[site], float))
         stiff = g.sigma * sg.K0 + sg.P
         for m in (float(lam[0]), float(lam[-1])):
-            rates += [math.sqrt(float(np.max(stiff)) / m), math.sqrt(float(np.min(stiff)) / m),
-                      float(np.max(sg.K0 + sg.D)) / m, float(np.min(sg.K0 + sg.D)) / m]
+            r = [math.sqrt(float(np.max(stiff)) / m), math.sqrt(float(np.min(stiff)) / m),
+                 float(np.max(sg.K0 + sg.D)) / m, float(np.min(sg.K0 + sg.D)) / m]
+            slow += r
+            fast += r
         a = g.sigma_hat * sg.K_hat + 1.0
-        rates += [float(np.max(np.sqrt(a * (sg.P + g.P_hat) / sg.M_hat))),
-                  float(np.max((sg.K_hat + g.D_hat) / sg.M_hat)),
-                  float(np.min(a * (sg.P + g.P_hat) / (sg.K_hat + g.D_hat)))]
-    rates += [1.0 / d for d in dbar.values() if d > 0]
-    rates = [r for r in rates if math.isfinite(r) and r > 0]
-    return min(rates) * 1e-3, max(rates) * 30.0
+        fast.append(float(np.max(np.sqrt(a * (sg.P + g.P_hat) / sg.M_hat))))
+        slow.append(float(np.min(a * (sg.P + g.P_hat) / (sg.K_hat + g.D_hat))))
+    fast += [1.0 / d for d in dbar.values() if d > 0]
+    slow = [r for r in slow if math.isfinite(r) and r > 0]
+    fast = [r for r in fast if math.isfinite(r) and r > 0]
+    return min(slow) * 1e-2, max(fast) * 30.0
 
 
 def r_lin(g: Gains, M: Mapping[Site, Arr], dbar: Mapping[Site, float], tau_h_max: float,
@@ -177,18 +188,26 @@ def r_lin(g: Gains, M: Mapping[Site, Arr], dbar: Mapping[Site, float], tau_h_max
     along the mode. Returns (r_lin, where: omega, d_m, d_s, mode index). Every value is the
     amplitude of one admissible input, so r_lin is a lower bound on the worst error of this
     model, and so on any valid r_A of it.
+
+    The search: a log grid of omega per delay pair; the local maxima along omega of every mode;
+    the ``REFINE`` largest of them zoomed (a fine grid between the grid neighbours, then a
+    bounded scalar search around the best fine point). Lightly damped modes have resonances a
+    few per cent wide, narrower than the grid: the zoom is what finds their top.
     """
     lo, hi = frequency_range(g, M, dbar)
     F = max(int(POINTS_PER_DECADE * math.log10(hi / lo)), 50)
-    omega = np.geomspace(lo, hi, F)
+    # and one point at 1e-4 lo for the static end: with no resonance the worst case is the limit
+    # omega -> 0 (constant inputs), which the response approaches from below, slowly
+    omega = np.concatenate([[lo * 1e-4], np.geomspace(lo, hi, F)])
     cands: list[tuple[float, int, float, float, int]] = []  # (amplitude, f, d_m, d_s, mode)
     for d_m in np.linspace(0.0, dbar["master"], grid):
         for d_s in np.linspace(0.0, dbar["slave"], grid):
             amp = mode_amplitude(g, M, omega, float(d_m), float(d_s), tau_h_max, tau_e_max)
             amp = np.where(np.isfinite(amp), amp, -np.inf)
-            fu = np.unravel_index(int(np.argmax(amp)), amp.shape)
-            cands.append((float(amp[fu]), int(fu[0]), float(d_m), float(d_s), int(fu[1])))
-    # refine the frequency around the best grid points only (the peaks are smooth in omega)
+            pad = np.pad(amp, ((1, 1), (0, 0)), constant_values=-np.inf)
+            peak = (amp >= pad[:-2]) & (amp >= pad[2:])
+            for f, u in zip(*np.nonzero(peak), strict=True):
+                cands.append((float(amp[f, u]), int(f), float(d_m), float(d_s), int(u)))
     best: tuple[float, float, float, float, int] = (-math.inf, math.nan, math.nan, math.nan, -1)
     for val0, f, dm, ds, u in sorted(cands, reverse=True)[:REFINE]:
         val, w = _refine(g, M, omega, f, dm, ds, u, tau_h_max, tau_e_max, val0)
@@ -203,13 +222,21 @@ def _refine(g: Gains, M: Mapping[Site, Arr], omega: Arr, f: int, d_m: float, d_s
     """The peak of one mode's amplitude between the grid neighbours of point ``f``."""
     lo = math.log(omega[max(f - 1, 0)])
     hi = math.log(omega[min(f + 1, len(omega) - 1)])
+    fine = np.exp(np.linspace(lo, hi, ZOOM))
+    a = mode_amplitude(g, M, fine, d_m, d_s, tau_h_max, tau_e_max)[:, u]
+    a = np.where(np.isfinite(a), a, -np.inf)
+    k = int(np.argmax(a))
+    lo_k, hi_k = math.log(fine[max(k - 1, 0)]), math.log(fine[min(k + 1, ZOOM - 1)])
 
     def neg(x: float) -> float:
-        a = mode_amplitude(g, M, np.array([math.exp(x)]), d_m, d_s, tau_h_max, tau_e_max)
-        v = float(a[0, u])
+        v = float(mode_amplitude(g, M, np.array([math.exp(x)]), d_m, d_s, tau_h_max,
+                                 tau_e_max)[0, u])
         return -v if math.isfinite(v) else math.inf
 
-    r = minimize_scalar(neg, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
-    if -float(r.fun) > at_grid:
-        return -float(r.fun), math.exp(float(r.x))
-    return at_grid, float(omega[f])
+    best, w = max((at_grid, float(omega[f])), (float(a[k]), float(fine[k])))
+    if hi_k > lo_k:
+        r = minimize_scalar(neg, bounds=(lo_k, hi_k), method="bounded",
+                            options={"xatol": 1e-7})
+        if -float(r.fun) > best:
+            best, w = -float(r.fun), math.exp(float(r.x))
+    return best, w
