@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     import tomllib
 
-    from teleop.lab.sweep import to_toml
+    from teleop.lab.dotted import to_toml
     from teleop.plan import make_plan
     from teleop.scenario import load_scenario
 

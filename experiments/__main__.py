@@ -22,7 +22,8 @@ SPECS = ("e1_confinement", "e2_decay", "e3a_omega", "e3b_map", "e4_compare",
 
 
 def main(argv: list[str] | None = None) -> int:
-    from teleop.lab.sweep import load_spec, run_sweep
+    from teleop.lab.runner import run_sweep
+    from teleop.lab.spec import load_spec
 
     p = argparse.ArgumentParser(prog="python -m experiments", description=__doc__)
     p.add_argument("--jobs", type=int, default=2)

@@ -12,21 +12,17 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from teleop.lab.report import FIGURES, Report, fmt, label_of, markdown_table
+from teleop.lab.figures import figure_fn
+from teleop.lab.labels import FINISHED, fmt, num
+from teleop.lab.report import figure_markdown, markdown_table
+from teleop.lab.results import Report
 
 Row = dict[str, Any]
 HERE = Path(__file__).resolve().parent
 
 
-def _n(x: Any) -> float:
-    try:
-        return float(x) if x is not None and not isinstance(x, bool) else math.nan
-    except (TypeError, ValueError):
-        return math.nan
-
-
 def _ok(rows: Iterable[Row]) -> list[Row]:
-    return [r for r in rows if r.get("status") in ("ok", "incomplete")]
+    return [r for r in rows if r.get("status") in FINISHED]
 
 
 def _g(x: float, digits: int = 3) -> str:
@@ -36,19 +32,19 @@ def _g(x: float, digits: int = 3) -> str:
 
 
 def _max(rows: Iterable[Row], col: str) -> float:
-    v = [_n(r.get(col)) for r in rows]
+    v = [num(r.get(col)) for r in rows]
     v = [x for x in v if math.isfinite(x)]
     return max(v) if v else math.nan
 
 
 def _min(rows: Iterable[Row], col: str) -> float:
-    v = [_n(r.get(col)) for r in rows]
+    v = [num(r.get(col)) for r in rows]
     v = [x for x in v if math.isfinite(x)]
     return min(v) if v else math.nan
 
 
 def _sum(rows: Iterable[Row], col: str) -> int:
-    return int(sum(_n(r.get(col)) for r in rows if math.isfinite(_n(r.get(col)))))
+    return int(sum(num(r.get(col)) for r in rows if math.isfinite(num(r.get(col)))))
 
 
 class Doc:
@@ -63,14 +59,14 @@ class Doc:
 
     def figure(self, rep: Report, name: str, cfg: Mapping[str, Any]) -> str:
         path = self.img / f"{name}.png"
-        cap = FIGURES[str(cfg["kind"])](rep, cfg, path)
-        rel = path.relative_to(self.docs)
-        self.lines += [f"![{cfg.get('title', name)}]({rel.as_posix()})", "", f"*{cap}*", ""]
+        cap = figure_fn(cfg, name)(rep, cfg, path)
+        self.lines += figure_markdown(str(cfg.get("title", name)),
+                                      path.relative_to(self.docs).as_posix(), cap)
         return cap
 
     def table(self, rows: Sequence[Row], cols: Sequence[str],
               label: Callable[[Mapping[str, Any]], str] | None = None) -> None:
-        bad = [r for r in rows if r.get("status") not in ("ok", "incomplete")]
+        bad = [r for r in rows if r.get("status") not in FINISHED]
         if bad:
             self.p("**Cells without a result:**", "; ".join(
                 f"{r.get('name')}: {r.get('status')} ({r.get('message') or 'no message'}; "
@@ -104,8 +100,8 @@ def _spread(rep: Report, rows: Sequence[Row]) -> float:
 def _at_start(rows: Sequence[Row]) -> bool:
     """The error and V are largest at t = 0 in every row."""
     return bool(rows) and all(
-        math.isclose(_n(r.get("error.max")), _n(r.get("error.initial")), rel_tol=1e-9)
-        and math.isclose(_n(r.get("V.max")), _n(r.get("bounds.V0")), rel_tol=1e-9)
+        math.isclose(num(r.get("error.max")), num(r.get("error.initial")), rel_tol=1e-9)
+        and math.isclose(num(r.get("V.max")), num(r.get("bounds.V0")), rel_tol=1e-9)
         for r in rows)
 
 
@@ -124,7 +120,7 @@ def e1(doc: Doc, results: Path) -> None:
           "e^{−κt} V0 + τ²/(4κω) (eq. 61).")
     doc.p("**Setup.**", str(rep.index.get("description") or ""),
           f"{len(rep.rows)} cells ({len({r.get('variant') for r in rep.rows})} delay models × "
-          f"dbar ∈ {{{', '.join(_g(d * 1000) for d in sorted({_n(r.get('dbar_m2s_s')) for r in rep.rows}))}}} ms), "  # noqa: E501
+          f"dbar ∈ {{{', '.join(_g(d * 1000) for d in sorted({num(r.get('dbar_m2s_s')) for r in rep.rows}))}}} ms), "  # noqa: E501
           f"{len(cert)} of them certified, {_g(_max(rep.rows, 'duration_s'))} s each at 1 kHz, "
           "lockstep.")
     doc.p("**Measured.**",
@@ -150,7 +146,7 @@ def e1(doc: Doc, results: Path) -> None:
                          "V.max_ratio_to_bound", "violations.age_over_dbar_ticks"],
               lambda r: str(r.get("variant")))
     for d in (0.05, 0.1):
-        spread = _spread(rep, [r for r in rows if _n(r.get("dbar_m2s_s")) == d])
+        spread = _spread(rep, [r for r in rows if num(r.get("dbar_m2s_s")) == d])
         doc.figure(rep, f"e1_timeseries_dbar{int(d * 1000)}ms", {
             "kind": "timeseries", "cells": {"dbar_m2s_s": d}, "log": True, "V": True,
             "paper_envelope": True, "legend": "lower left",
@@ -177,28 +173,28 @@ def e2(doc: Doc, results: Path) -> None:
           "V(t) ≤ V(t_r) e^{−κ(t − t_r)} after the release time t_r, so V decays at least at "
           "rate κ, and ‖q_m − q_s‖ ≤ sqrt(6V/p′) at least at rate κ/2.")
     doc.p("**Setup.**", str(rep.index.get("description") or ""),
-          f"{len(rows)} runs ({len({_n(r.get('bounds.kappa')) for r in rows})} values of κ × "
+          f"{len(rows)} runs ({len({num(r.get('bounds.kappa')) for r in rows})} values of κ × "
           f"{len({r.get('seed') for r in rows})} seeds), walk delay up to dbar = "
           f"{_g(_max(rows, 'dbar_m2s_s') * 1000)} ms.")
     worst = _max(rows, "m.decay.V_ratio_to_guarantee_max")
     lines = []
-    for k in sorted({_n(r.get("bounds.kappa")) for r in rows}):
-        kr = [r for r in rows if _n(r.get("bounds.kappa")) == k]
+    for k in sorted({num(r.get("bounds.kappa")) for r in rows}):
+        kr = [r for r in rows if num(r.get("bounds.kappa")) == k]
         lines.append(f"κ = {_g(k)}/s: fitted V rate {_g(_min(kr, 'm.decay.V_rate_fit'))}–"
                      f"{_g(_max(kr, 'm.decay.V_rate_fit'))}/s, slowest "
                      f"{_g(_min(kr, 'm.decay.V_rate_min'))}/s, error rate "
                      f"{_g(_min(kr, 'm.decay.err_rate_fit'))}–"
                      f"{_g(_max(kr, 'm.decay.err_rate_fit'))}/s (κ/2 = {_g(k / 2)})")
-    slow = [r for r in rows if _n(r.get("m.decay.V_rate_min")) < _n(r.get("bounds.kappa"))]
+    slow = [r for r in rows if num(r.get("m.decay.V_rate_min")) < num(r.get("bounds.kappa"))]
     doc.p("**Measured:**", "; ".join(lines) + ".",
           f"The largest value of V(t)/(V(t_r) e^{{−κ(t−t_r)}}) over all runs and all t ≥ t_r "
           f"is {_g(worst, 4)} (1 at t = t_r itself). The fit is a least-squares line through "
           "log V from t_r until V falls to 10⁻⁶ V(t_r) (10⁻³ for the error); the slowest rate "
           "is min over t ≥ t_r + 0.2 s of −ln(V/V(t_r))/(t − t_r).")
-    ratios = [_n(r.get("m.decay.V_rate_fit")) / _n(r.get("bounds.kappa")) for r in rows]
-    ks = sorted({_n(r.get("bounds.kappa")) for r in rows})
-    lo_k = [r for r in rows if _n(r.get("bounds.kappa")) == ks[0]] if ks else []
-    hi_k = [r for r in rows if _n(r.get("bounds.kappa")) == ks[-1]] if ks else []
+    ratios = [num(r.get("m.decay.V_rate_fit")) / num(r.get("bounds.kappa")) for r in rows]
+    ks = sorted({num(r.get("bounds.kappa")) for r in rows})
+    lo_k = [r for r in rows if num(r.get("bounds.kappa")) == ks[0]] if ks else []
+    hi_k = [r for r in rows if num(r.get("bounds.kappa")) == ks[-1]] if ks else []
     doc.p("**Verdict:** the claim", _verdict(worst <= 1 + 1e-6 and not slow and len(rows) > 0),
           "in every run. The measured decay is much faster than the guarantee: per run, the "
           f"fitted V rate is {_g(min(ratios), 2)}× to {_g(max(ratios), 2)}× κ. From κ = "
@@ -227,29 +223,29 @@ def e3(doc: Doc, results: Path) -> None:
           "(K0 + 3σc v̄² + D) dt/λ1 + (P + σ(K0 + σc v̄²)) dt²/(2λ1) < 2).")
     doc.p(f"### {rep.title}")
     doc.p("**Setup.**", str(rep.index.get("description") or ""))
-    first_bad = min((_n(r.get("controller.omega")) for r in rows
+    first_bad = min((num(r.get("controller.omega")) for r in rows
                      if r.get("bounds.sampled_ok") is False), default=math.nan)
-    div = [r for r in rows if r.get("m.diverged") or r.get("status") not in ("ok", "incomplete")]
-    first_div = min((_n(r.get("controller.omega")) for r in div), default=math.nan)
+    div = [r for r in rows if r.get("m.diverged") or r.get("status") not in FINISHED]
+    first_div = min((num(r.get("controller.omega")) for r in div), default=math.nan)
     stable_unsafe = [r for r in ok if r.get("bounds.sampled_ok") is False
                      and not r.get("m.diverged")]
-    touching = [r for r in ok if _n(r.get("torque.tau_e_max_norm")) > 0]
+    touching = [r for r in ok if num(r.get("torque.tau_e_max_norm")) > 0]
     conv = sorted([r for r in ok if not r.get("m.diverged")],
-                  key=lambda r: _n(r.get("controller.omega")))
+                  key=lambda r: num(r.get("controller.omega")))
     if conv:
         a, b = conv[0], conv[-1]
         doc.p("**Measured.**",
-              f"From ω = {_g(_n(a['controller.omega']))} to {_g(_n(b['controller.omega']))}, "
-              f"r_A fell from {_g(_n(a['bounds.r_A']))} to {_g(_n(b['bounds.r_A']))} rad "
-              f"(×{_g(_n(b['bounds.r_A']) / _n(a['bounds.r_A']), 2)}) and the measured steady "
+              f"From ω = {_g(num(a['controller.omega']))} to {_g(num(b['controller.omega']))}, "
+              f"r_A fell from {_g(num(a['bounds.r_A']))} to {_g(num(b['bounds.r_A']))} rad "
+              f"(×{_g(num(b['bounds.r_A']) / num(a['bounds.r_A']), 2)}) and the measured steady "
               f"error (the slave touched the wall in {len(touching)} of {len(ok)} runs; in the "
               f"runs that converged max ‖τ_e‖ {_g(_max(conv, 'torque.tau_e_max_norm'))} N m, "
               f"{_sum(conv, 'violations.tau_e_over_bound_ticks')} ticks over its 2 N m bound) "
-              f"from {_g(_n(a['error.steady']))} to "
-              f"{_g(_n(b['error.steady']))} rad (×"
-              f"{_g(_n(b['error.steady']) / _n(a['error.steady']), 2)}). The sampled-loop check "
+              f"from {_g(num(a['error.steady']))} to "
+              f"{_g(num(b['error.steady']))} rad (×"
+              f"{_g(num(b['error.steady']) / num(a['error.steady']), 2)}). The sampled-loop check "
               f"fails from ω = {_g(first_bad)} on (value "
-              f"{_g(min((_n(r.get('m.sampled_value')) for r in rows if r.get('bounds.sampled_ok') is False), default=math.nan))}"  # noqa: E501
+              f"{_g(min((num(r.get('m.sampled_value')) for r in rows if r.get('bounds.sampled_ok') is False), default=math.nan))}"  # noqa: E501
               f" ≥ 2); the run diverged (speed over 20× the 2 rad/s bound, or error over "
               f"10 rad) from ω = {_g(first_div)} on"
               + (f"; {len(stable_unsafe)} run(s) between the two still converged (the check "
@@ -312,23 +308,23 @@ def e4(doc: Doc, results: Path) -> None:
     parts = []
     for scene in ("free", "wall"):
         sr = sorted([r for r in rows if r.get("environment.scene") == scene],
-                    key=lambda r: _n(r.get("error.rms")))
+                    key=lambda r: num(r.get("error.rms")))
         if sr:
             parts.append(f"{scene}: rms error " + ", ".join(
-                f"{r.get('variant')} {_g(_n(r.get('error.rms')))} rad" for r in sr)
+                f"{r.get('variant')} {_g(num(r.get('error.rms')))} rad" for r in sr)
                 + "; energy absorbed by the controllers " + ", ".join(
-                f"{r.get('variant')} {_g(_n(r.get('m.energy.controllers_absorbed_J')))} J"
+                f"{r.get('variant')} {_g(num(r.get('m.energy.controllers_absorbed_J')))} J"
                 for r in sr) + "; rms ‖τ_m‖ " + ", ".join(
-                f"{r.get('variant')} {_g(_n(r.get('m.torque.tau_m_rms')))} N m" for r in sr))
+                f"{r.get('variant')} {_g(num(r.get('m.torque.tau_m_rms')))} N m" for r in sr))
     wall = [r for r in rows if r.get("environment.scene") == "wall"]
     parts.append("in the wall runs the slave touched the wall with every controller: "
                  + ", ".join(f"{r.get('variant')} max ‖τ_e‖ "
-                             f"{_g(_n(r.get('torque.tau_e_max_norm')))} N m "
-                             f"({int(_n(r.get('violations.tau_e_over_bound_ticks')))} ticks "
+                             f"{_g(num(r.get('torque.tau_e_max_norm')))} N m "
+                             f"({int(num(r.get('violations.tau_e_over_bound_ticks')))} ticks "
                              "over the 2 N m bound: impacts on a rigid wall)" for r in wall)
-                 if all(_n(r.get("torque.tau_e_max_norm")) > 0 for r in wall) else
+                 if all(num(r.get("torque.tau_e_max_norm")) > 0 for r in wall) else
                  "in the wall runs not every slave touched the wall: " + ", ".join(
-                     f"{r.get('variant')} max ‖τ_e‖ {_g(_n(r.get('torque.tau_e_max_norm')))}"
+                     f"{r.get('variant')} max ‖τ_e‖ {_g(num(r.get('torque.tau_e_max_norm')))}"
                      " N m" for r in wall))
     doc.p("**Measured** (ordered from the smallest rms error):", ". ".join(parts) + ".",
           "The operator's torque is the same recorded trace in every run of a scene, so the "
@@ -360,24 +356,24 @@ def e5(doc: Doc, results: Path) -> None:
           "draws when one of them breaks?")
     doc.p("**Setup.**", str(rep.index.get("description") or ""))
     nom = next((r for r in ok if r.get("variant") == "nominal"), None)
-    broke = [r for r in ok if (_n(r.get("m.claim.envelope_ticks")) or 0) > 0
-             or _n(r.get("m.claim.V_max_ratio_to_bound")) > 1]
+    broke = [r for r in ok if (num(r.get("m.claim.envelope_ticks")) or 0) > 0
+             or num(r.get("m.claim.V_max_ratio_to_bound")) > 1]
     items = []
     for r in rows:
-        if r.get("status") not in ("ok", "incomplete"):
+        if r.get("status") not in FINISHED:
             items.append(f"{r.get('variant')}: run {r.get('status')}")
             continue
         flags = []
         for col, what in (("violations.age_over_dbar_ticks", "ticks with age > dbar"),
                           ("violations.saturated_ticks", "saturated ticks"),
                           ("violations.tau_h_over_bound_ticks", "ticks ‖τ_h‖ over its bound")):
-            if _n(r.get(col)) > 0:
-                flags.append(f"{int(_n(r.get(col)))} {what}")
-        items.append(f"{r.get('variant')}: max error {_g(_n(r.get('error.max')))} rad, sup "
-                     f"after release {_g(_n(r.get('error.max_after_release')))} rad, final "
-                     f"{_g(_n(r.get('error.final')))} rad, "
-                     f"{_g(_n(r.get('m.claim.err_over_envelope_max')), 2)}× the claimed "
-                     f"envelope, V {_g(_n(r.get('m.claim.V_max_ratio_to_bound')), 2)}× its "
+            if num(r.get(col)) > 0:
+                flags.append(f"{int(num(r.get(col)))} {what}")
+        items.append(f"{r.get('variant')}: max error {_g(num(r.get('error.max')))} rad, sup "
+                     f"after release {_g(num(r.get('error.max_after_release')))} rad, final "
+                     f"{_g(num(r.get('error.final')))} rad, "
+                     f"{_g(num(r.get('m.claim.err_over_envelope_max')), 2)}× the claimed "
+                     f"envelope, V {_g(num(r.get('m.claim.V_max_ratio_to_bound')), 2)}× its "
                      f"bound" + (f" ({', '.join(flags)})" if flags else " (no flag raised)"))
     doc.p("**Measured:**", "; ".join(items) + ".")
     if nom is not None:
@@ -393,9 +389,9 @@ def e5(doc: Doc, results: Path) -> None:
                      "m.claim.V_max_ratio_to_bound", "m.diverged"],
               lambda r: str(r.get("variant")))
     for r in rep.rows:  # derived: sup error after release against the claimed r_A
-        r["x.after_over_claim_r_A"] = _n(r.get("error.max_after_release")) / _n(
+        r["x.after_over_claim_r_A"] = num(r.get("error.max_after_release")) / num(
             r.get("m.claim.r_A"))
-        r["x.final_over_nominal"] = _n(r.get("error.final")) / _n(nom.get("error.final")) \
+        r["x.final_over_nominal"] = num(r.get("error.final")) / num(nom.get("error.final")) \
             if nom is not None else math.nan
     doc.figure(rep, "e5_ratios", {
         "kind": "bars", "y": ["m.claim.err_over_envelope_max", "m.claim.V_max_ratio_to_bound",
@@ -426,17 +422,17 @@ def e6(doc: Doc, results: Path) -> None:
           "bounds, and how do the paper's printed constants compare with the corrected ones?")
     doc.p("**Setup.**", str(rep.index.get("description") or ""))
     per = []
-    for om in sorted({_n(r.get("controller.omega")) for r in rows}):
-        orr = [r for r in rows if _n(r.get("controller.omega")) == om]
-        worst = max(orr, key=lambda r: _n(r.get("error.steady")))
-        per.append(f"ω = {_g(om)}: worst steady error {_g(_n(worst.get('error.steady')))} rad "
-                   f"({worst.get('variant')}), r_A = {_g(_n(worst.get('bounds.r_A')))} rad, "
-                   f"ratio {_g(_n(worst.get('m.ratio.steady_over_r_A')), 2)} "
-                   f"(r_A as printed {_g(_n(worst.get('bounds.r_A_paper')))} rad: ratio "
-                   f"{_g(_n(worst.get('m.ratio.steady_over_r_A_paper')), 2)})")
-    ratio = _n(rows[0].get("bounds.r_A")) / _n(rows[0].get("bounds.r_A_paper")) if rows \
+    for om in sorted({num(r.get("controller.omega")) for r in rows}):
+        orr = [r for r in rows if num(r.get("controller.omega")) == om]
+        worst = max(orr, key=lambda r: num(r.get("error.steady")))
+        per.append(f"ω = {_g(om)}: worst steady error {_g(num(worst.get('error.steady')))} rad "
+                   f"({worst.get('variant')}), r_A = {_g(num(worst.get('bounds.r_A')))} rad, "
+                   f"ratio {_g(num(worst.get('m.ratio.steady_over_r_A')), 2)} "
+                   f"(r_A as printed {_g(num(worst.get('bounds.r_A_paper')))} rad: ratio "
+                   f"{_g(num(worst.get('m.ratio.steady_over_r_A_paper')), 2)})")
+    ratio = num(rows[0].get("bounds.r_A")) / num(rows[0].get("bounds.r_A_paper")) if rows \
         else math.nan
-    contact = [r for r in rows if _n(r.get("torque.tau_e_max_norm")) > 0]
+    contact = [r for r in rows if num(r.get("torque.tau_e_max_norm")) > 0]
     over_e = _sum(rows, "violations.tau_e_over_bound_ticks")
     over_h = _sum(rows, "violations.tau_h_over_bound_ticks")
     doc.p("**Measured:**", "; ".join(per) + ".",
@@ -504,17 +500,17 @@ def e7(doc: Doc, results: Path) -> None:
     la, pa = _dbar_line(scen, {**over, **seta})
     lb, pb = _dbar_line(scen, over)
     items = []
-    for r in sorted(ok, key=lambda r: (str(r.get("variant")), _n(r.get("dbar_m2s_s")))):
-        items.append(f"{r.get('variant')} at dbar = {_g(_n(r.get('dbar_m2s_s')))} s "
+    for r in sorted(ok, key=lambda r: (str(r.get("variant")), num(r.get("dbar_m2s_s")))):
+        items.append(f"{r.get('variant')} at dbar = {_g(num(r.get('dbar_m2s_s')))} s "
                      f"(printed {'accepts' if r.get('bounds.feasible_paper') else 'rejects'}, "
                      f"corrected {'accepts' if r.get('bounds.feasible') else 'rejects'}): max "
-                     f"error {_g(_n(r.get('error.max')))} rad = "
-                     f"{_g(_n(r.get('m.paper.err_over_envelope_max')), 2)}× the paper's "
-                     f"envelope, V up to {_g(_n(r.get('m.paper.V_max_ratio_to_bound')), 2)}× "
+                     f"error {_g(num(r.get('error.max')))} rad = "
+                     f"{_g(num(r.get('m.paper.err_over_envelope_max')), 2)}× the paper's "
+                     f"envelope, V up to {_g(num(r.get('m.paper.V_max_ratio_to_bound')), 2)}× "
                      f"the paper's bound")
     doc.p("**Measured:**", "; ".join(items) + ".")
     acc = [r for r in ok if r.get("bounds.feasible_paper")]
-    broken = [r for r in acc if _n(r.get("m.paper.V_max_ratio_to_bound")) > 1]
+    broken = [r for r in acc if num(r.get("m.paper.V_max_ratio_to_bound")) > 1]
     doc.p("**Where the corrected certificate draws the line** (bisection on dbar with "
           "`teleop.plan.make_plan`, same gains, constant delay): set A is "
           + (f"certified up to dbar = {_g(la)} s" if la > 0 else "rejected at every dbar down "
@@ -524,16 +520,16 @@ def e7(doc: Doc, results: Path) -> None:
     rejected = [r for r in broken if not r.get("bounds.feasible")]
     b_long = [r for r in ok if r.get("variant") == "set B" and r.get("bounds.feasible_paper")
               and not r.get("bounds.feasible")]
-    b_fine = [r for r in b_long if _n(r.get("m.paper.V_max_ratio_to_bound")) <= 1]
+    b_fine = [r for r in b_long if num(r.get("m.paper.V_max_ratio_to_bound")) <= 1]
     doc.p("**Verdict:**", f"{len(broken)} of the {len(acc)} runs whose gains the printed "
           "conditions accept broke the printed bound on V (eq. 61)" +
           (", and the error left the paper's envelope in "
-           f"{sum(_n(r.get('m.paper.envelope_ticks')) > 0 for r in broken)} of them" if broken
+           f"{sum(num(r.get('m.paper.envelope_ticks')) > 0 for r in broken)} of them" if broken
            else "") + "; the corrected certificate rejects "
           + ("every one of them." if len(rejected) == len(broken) else
              f"{len(rejected)} of them.")
           + (f" Set B shows the other side: accepted as printed and rejected by the corrected "
-             f"certificate at dbar = {', '.join(_g(_n(r.get('dbar_m2s_s'))) for r in b_fine)} "
+             f"certificate at dbar = {', '.join(_g(num(r.get('dbar_m2s_s'))) for r in b_fine)} "
              "s, yet within the paper's bounds in the run: the corrected certificate is "
              "sufficient, not necessary." if b_fine else ""))
     doc.table(rows, ["dbar_m2s_s", "bounds.feasible_paper", "bounds.feasible", "error.max",
@@ -615,4 +611,4 @@ def write_results(results: Path, docs: Path) -> Path:
     return md
 
 
-__all__ = ["label_of", "write_results"]
+__all__ = ["write_results"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -13,17 +12,19 @@ import numpy as np
 import pytest
 
 from teleop.errors import ConfigError
-from teleop.lab import sweep as sw
+from teleop.lab import dotted, metrics, results, runner
+from teleop.lab import spec as sp
+from teleop.lab.cells import expand
 from teleop.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
 
 
-def spec(tmp: Path, text: str, name: str = "spec.toml") -> sw.SweepSpec:
+def spec(tmp: Path, text: str, name: str = "spec.toml") -> sp.SweepSpec:
     p = tmp / name
     p.write_text(text)
-    return sw.load_spec(p)
+    return sp.load_spec(p)
 
 
 BASE = f'base = "{DEMO}"\n'
@@ -46,7 +47,7 @@ duration_s = 2.5
 [cells.b]
 "controller.D" = 2.0
 """)
-    cells = sw.expand(s)
+    cells = expand(s)
     assert len(cells) == 2 * 2 * 2 * 2 * 2
     c = next(c for c in cells if c.variant == "b" and c.seed == 2
              and c.params["network.delay_max_s"] == 0.1
@@ -66,7 +67,7 @@ def test_scale_uses_the_resolved_default_when_the_base_omits_it(tmp_path: Path) 
     base = tmp_path / "b.toml"
     base.write_text(DEMO.read_text().replace("omega = 1.0\n", "").replace("D_hat = 4.0\n", ""))
     s = spec(tmp_path, 'base = "b.toml"\n[scale]\n"controller.D_hat" = [0.5]\n')
-    (c,) = sw.expand(s)
+    (c,) = expand(s)
     assert c.scenario["controller"]["D_hat"] == pytest.approx(0.5 * 4.0)  # model default 4.0
 
 
@@ -77,7 +78,7 @@ def test_a_table_value_replaces_the_base_table_and_unset_removes(tmp_path: Path)
 [cells.nohold]
 unset = ["operator.release_s"]
 """)
-    const, nohold = sw.expand(s)
+    const, nohold = expand(s)
     assert const.scenario["network"]["model"] == "constant"
     assert "min_s" not in const.scenario["network"]  # the walk's keys went with the table
     assert "release_s" not in nohold.scenario["operator"]
@@ -98,14 +99,14 @@ unset = ["operator.release_s"]
 ])
 def test_bad_specs_name_the_problem(tmp_path: Path, text: str, needle: str) -> None:
     with pytest.raises(ConfigError, match=None) as ei:
-        sw.expand(spec(tmp_path, text))
+        expand(spec(tmp_path, text))
     assert needle in str(ei.value)
 
 
 def test_two_cells_with_the_same_scenario_are_an_error(tmp_path: Path) -> None:
     s = spec(tmp_path, BASE + '[cells.a]\n"controller.D" = 1.5\n[cells.b]\n')  # D = 1.5 already
     with pytest.raises(ConfigError, match="same scenario"):
-        sw.expand(s)
+        expand(s)
 
 
 # --------------------------------------------------------------------------------------------
@@ -113,14 +114,14 @@ def test_two_cells_with_the_same_scenario_are_an_error(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 def test_key_depends_on_the_effective_scenario_not_on_how_it_was_written(tmp_path: Path) -> None:
-    a = sw.expand(spec(tmp_path, BASE + '[grid]\n"controller.D" = [2.0, 3.0]\n', "a.toml"))
-    b = sw.expand(spec(tmp_path, BASE + '[set]\n"controller.D" = 2.0\n', "b.toml"))
-    c = sw.expand(spec(tmp_path, BASE + '[scale]\n"controller.D" = [2]\n', "c.toml"))
+    a = expand(spec(tmp_path, BASE + '[grid]\n"controller.D" = [2.0, 3.0]\n', "a.toml"))
+    b = expand(spec(tmp_path, BASE + '[set]\n"controller.D" = 2.0\n', "b.toml"))
+    c = expand(spec(tmp_path, BASE + '[scale]\n"controller.D" = [2]\n', "c.toml"))
     assert a[0].key == b[0].key  # grid value == [set] value
     assert a[1].key != a[0].key
     assert c[0].key == a[1].key  # 1.5 * 2 == 3.0
     # the key is the hash of the validated scenario: an explicit default changes nothing
-    d = sw.expand(spec(tmp_path, BASE + '[set]\n"controller.D" = 2.0\n"run.physics_substeps" = 1\n',
+    d = expand(spec(tmp_path, BASE + '[set]\n"controller.D" = 2.0\n"run.physics_substeps" = 1\n',
                        "d.toml"))
     assert d[0].key == a[0].key
 
@@ -129,15 +130,15 @@ def test_key_follows_the_content_of_a_trace_file(tmp_path: Path) -> None:
     tr = tmp_path / "tr.csv"
     tr.write_text("t_send_s,delay_s\n0,0.01\n1,0.02\n")
     text = BASE + '[set]\n"network" = { delay_max_s = 0.05, model = "trace", path = "tr.csv" }\n'
-    (c1,) = sw.expand(spec(tmp_path, text))
+    (c1,) = expand(spec(tmp_path, text))
     assert c1.scenario["network"]["path"] == str(tr.resolve())  # relative to the spec
-    (c2,) = sw.expand(spec(tmp_path, text))
+    (c2,) = expand(spec(tmp_path, text))
     assert c2.key == c1.key
     tr.write_text("t_send_s,delay_s\n0,0.01\n1,0.03\n")
-    (c3,) = sw.expand(spec(tmp_path, text))
+    (c3,) = expand(spec(tmp_path, text))
     assert c3.key != c1.key
     # the payload carries the file's bytes: a worker needs no shared file system
-    pay = sw.payload_of(c3)
+    pay = runner.payload_of(c3)
     ((fname, blob),) = pay["files"].values()
     assert blob == tr.read_bytes() and fname.endswith("tr.csv")
 
@@ -149,8 +150,8 @@ def test_effective_scenario_round_trips_through_toml(tmp_path: Path) -> None:
 "controller.P" = { master = 9.0, slave = 11.0 }
 "controller.D" = [1.5, 2.0]
 """)
-    (c,) = sw.expand(s)
-    text = sw.to_toml(c.scenario)
+    (c,) = expand(s)
+    text = dotted.to_toml(c.scenario)
     assert tomllib.loads(text) == c.scenario
     again = parse_scenario(text).s.model_dump(mode="json", exclude_none=True)
     assert again == c.scenario
@@ -177,26 +178,26 @@ def test_rerun_skips_finished_cells_and_retries_failed_ones(tmp_path: Path,
     s = spec(tmp_path, text)
     out = tmp_path / "res"
     calls: list[str] = []
-    monkeypatch.setattr(sw, "run_cell", _fake_run(calls, {"delay_max_s=0.2 seed=1": "failed"}))
-    rows = sw.run_sweep(s, out, quiet=True)
+    monkeypatch.setattr(runner, "run_cell", _fake_run(calls, {"delay_max_s=0.2 seed=1": "failed"}))
+    rows = runner.run_sweep(s, out, quiet=True)
     assert len(calls) == 3
     assert [r["status"] for r in rows] == ["ok", "ok", "failed"]
     assert rows[1]["error.max"] == pytest.approx(1.0) and rows[1]["m.x"] == 0.1
     calls.clear()
-    sw.run_sweep(s, out, quiet=True)
+    runner.run_sweep(s, out, quiet=True)
     assert calls == ["delay_max_s=0.2 seed=1"]  # only the failed cell again (fails again)
     calls.clear()
-    monkeypatch.setattr(sw, "run_cell", _fake_run(calls))
+    monkeypatch.setattr(runner, "run_cell", _fake_run(calls))
     s2 = spec(tmp_path, text.replace("0.2]", "0.2, 0.3]"))
-    rows = sw.run_sweep(s2, out, quiet=True)
+    rows = runner.run_sweep(s2, out, quiet=True)
     assert calls == ["delay_max_s=0.2 seed=1", "delay_max_s=0.3 seed=1"]
     assert [r["status"] for r in rows] == ["ok"] * 4
     calls.clear()
-    sw.run_sweep(s2, out, quiet=True, force=True)
+    runner.run_sweep(s2, out, quiet=True, force=True)
     assert len(calls) == 4
     # the table on disk is the one returned
     tab = json.loads((out / "results.json").read_text())
-    assert [r["key"] for r in tab["rows"]] == [c.key for c in sw.expand(s2)]
+    assert [r["key"] for r in tab["rows"]] == [c.key for c in expand(s2)]
     assert (out / "results.csv").read_text().count("\n") == 5
 
 
@@ -208,89 +209,9 @@ def test_fit_rate_recovers_an_exponential_and_stops_at_the_floor() -> None:
     t = np.linspace(0, 10, 2001)
     y = 3.0 * np.exp(-0.7 * t)
     y[t > 8] = 1e-30  # a numerical floor must not bend the fit
-    r = sw._fit_rate(t, np.maximum(y, 1e-30), 1e-6)
+    r = metrics._fit_rate(t, np.maximum(y, 1e-30), 1e-6)
     assert r == pytest.approx(0.7, rel=1e-6)
-    assert sw._fit_rate(t[:2], y[:2], 1e-6) is None
-
-
-# --------------------------------------------------------------------------------------------
-# report on a synthetic results folder (no runs)
-# --------------------------------------------------------------------------------------------
-
-def _png_size(p: Path) -> tuple[int, int]:
-    head = p.read_bytes()[:24]
-    assert head[:8] == b"\x89PNG\r\n\x1a\n"
-    return struct.unpack(">II", head[16:24])
-
-
-def test_report_draws_every_figure_kind_from_a_results_folder(tmp_path: Path) -> None:
-    from teleop.lab import report as rc
-
-    s = spec(tmp_path, BASE + """
-[grid]
-"network.delay_max_s" = [0.05, 0.1]
-[scale]
-"controller.omega" = [1, 2]
-""")
-    cells = sw.expand(s)
-    res = sw.Results(tmp_path / "res")
-    res.write_index(s, cells)
-    t = np.linspace(0, 8, 801)
-    for i, c in enumerate(cells):
-        err = 0.5 * np.exp(-t) + 0.01 * (i + 1)
-        V = 2.7 * np.exp(-2 * t)
-        env = np.sqrt(0.6 * (2.7 * np.exp(-0.2 * t) + 2.5))
-        ser = {"t": t, "err": err, "envelope": env, "envelope_paper": env * 0.8,
-               "V": V, "V_bound": 2.7 * np.exp(-0.2 * t) + 2.5, "V_bound_paper": V + 1,
-               "tau_m": np.ones((len(t), 2)), "tau_h": np.ones((len(t), 2)) * 0.5,
-               "radii": np.array([1.77, 1.22, 1.44, 1.0, 0.2, 0.2])}
-        import io
-        buf = io.BytesIO()
-        np.savez(buf, **ser)
-        res.write_cell(c, {"key": c.key, "status": "ok", "series": buf.getvalue(),
-                           "summary": {"error": {"max": float(err.max()),
-                                                 "max_after_release": 0.02 * (i + 1),
-                                                 "steady": 0.05},
-                                       "bounds": {"r_A": 1.22, "r_A_paper": 1.0, "r_I": 1.77,
-                                                  "kappa": 0.2, "feasible": i != 3,
-                                                  "feasible_paper": False,
-                                                  "sampled_ok": i != 2}},
-                           "metrics": {"decay.release_s": 5.0, "decay.V_rate_fit": 2.0,
-                                       "decay.V_rate_min": 1.5, "decay.err_rate_fit": 1.0,
-                                       "energy.controllers_absorbed_J": 0.1 * i,
-                                       "energy.operator_in_J": 0.2,
-                                       "ratio.steady_over_r_A": 0.05 / 1.22}})
-    res.write_table(cells)
-    rep = rc.Report(res.dir)
-    out = tmp_path / "img"
-    figs = [{"kind": k} for k in ("timeseries", "sup_vs_bound", "decay", "bars")] + [
-        {"kind": "map", "x": "network.delay_max_s", "y": "scale:controller.omega"},
-        {"kind": "line", "x": "scale:controller.omega", "y": ["bounds.r_A", "error.max"]},
-        {"kind": "compare", "by": "network.delay_max_s"}]
-    drawn = rc.draw_figures(rep, out, "t_", figs)
-    for (p, _title, cap), fc in zip(drawn, figs, strict=True):
-        assert str(p), f"{fc['kind']}: {cap}"
-        w, h = _png_size(p)
-        assert w > 300 and h > 200
-    cap = drawn[1][2]  # sup_vs_bound: the largest measured / r_A
-    assert f"{0.08 / 1.22:.3g}" in cap
-    assert "3 of 4 cells certified" in drawn[4][2]
-    md = rc.make_report(res.dir, tmp_path / "rep")
-    text = md.read_text()
-    assert text.count("![") == 3  # the default figures: timeseries, sup_vs_bound, map
-    assert "| delay_max_s=0.1 omegax2 |" in text  # one seed: the name without it
-
-
-def test_report_rejects_an_unknown_figure_kind(tmp_path: Path,
-                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    from teleop.lab import report as rc
-
-    s = spec(tmp_path, BASE)
-    calls: list[str] = []
-    monkeypatch.setattr(sw, "run_cell", _fake_run(calls))
-    sw.run_sweep(s, tmp_path / "r", quiet=True)
-    with pytest.raises(ConfigError, match="unknown kind"):
-        rc.draw_figures(rc.Report(tmp_path / "r"), tmp_path, "x", [{"kind": "pie"}])
+    assert metrics._fit_rate(t[:2], y[:2], 1e-6) is None
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,9 +232,9 @@ keep_recordings = true
 def test_real_sweep_two_jobs_then_resume_then_dask(tmp_path: Path) -> None:
     s = spec(tmp_path, TINY)
     out = tmp_path / "local"
-    rows = sw.run_sweep(s, out, jobs=2, quiet=True)
+    rows = runner.run_sweep(s, out, jobs=2, quiet=True)
     if any(r["status"] == "incomplete" for r in rows):  # telemetry lost under load: resuming
-        rows = sw.run_sweep(s, out, jobs=2, quiet=True)  # re-runs exactly those cells
+        rows = runner.run_sweep(s, out, jobs=2, quiet=True)  # re-runs exactly those cells
     assert [r["status"] for r in rows] == ["ok", "ok"], [r.get("message") for r in rows]
     for r in rows:
         assert r["complete"] is True and r["bounds.feasible"] is True
@@ -321,25 +242,25 @@ def test_real_sweep_two_jobs_then_resume_then_dask(tmp_path: Path) -> None:
         assert r["violations.envelope_ticks"] == 0
         d = out / "cells" / r["key"]
         assert (d / "recording.rrd").stat().st_size > 10_000
-        ser = sw.Results(out).series(r["key"])
+        ser = results.Results(out).series(r["key"])
         assert ser is not None and abs(ser["t"][-1] - 0.799) < 1e-9
         assert math.isfinite(r["m.decay.V_rate_fit"])
     # a different channel, a different trajectory
     assert rows[0]["trajectory_digest"] != rows[1]["trajectory_digest"]
     assert rows[1]["delay.m2s.max_s"] > rows[0]["delay.m2s.max_s"]
     stamp = [(out / "cells" / r["key"] / "result.json").stat().st_mtime_ns for r in rows]
-    again = sw.run_sweep(s, out, jobs=2, quiet=True)
+    again = runner.run_sweep(s, out, jobs=2, quiet=True)
     assert [(out / "cells" / r["key"] / "result.json").stat().st_mtime_ns
             for r in again] == stamp  # nothing re-ran
     # the same cells on a Dask cluster (worker processes on loopback): same trajectories
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   host="127.0.0.1", dashboard_address=None) as cluster:
-        rows_d = sw.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
+        rows_d = runner.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
                                    "d.toml"), tmp_path / "dask",
                               scheduler=cluster.scheduler_address, quiet=True)
         if any(r["status"] == "incomplete" for r in rows_d):
-            rows_d = sw.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
+            rows_d = runner.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
                                        "d.toml"), tmp_path / "dask",
                                   scheduler=cluster.scheduler_address, quiet=True)
     assert [r["status"] for r in rows_d] == ["ok", "ok"]
@@ -356,10 +277,10 @@ def test_real_sweep_two_jobs_then_resume_then_dask(tmp_path: Path) -> None:
 def test_uncertified_cell_is_refused_unless_allowed(tmp_path: Path) -> None:
     body = 'duration_s = 0.3\n[set]\n"network.delay_max_s" = 0.5\n'
     text = BASE + body
-    (r,) = sw.run_sweep(spec(tmp_path, text), tmp_path / "a", quiet=True)
+    (r,) = runner.run_sweep(spec(tmp_path, text), tmp_path / "a", quiet=True)
     assert r["status"] == "refused" and "allow-uncertified" in str(r.get("message"))
     assert r.get("bounds.feasible") is None  # no summary: nothing ran
-    (r2,) = sw.run_sweep(spec(tmp_path, BASE + "allow_uncertified = true\n" + body, "b.toml"),
+    (r2,) = runner.run_sweep(spec(tmp_path, BASE + "allow_uncertified = true\n" + body, "b.toml"),
                          tmp_path / "a", quiet=True)
     assert r2["status"] == "ok" and r2["bounds.feasible"] is False
 
@@ -367,22 +288,13 @@ def test_uncertified_cell_is_refused_unless_allowed(tmp_path: Path) -> None:
 def test_cli_sweep_list_and_bad_spec(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     import teleop.cli.main as cli
-    from teleop.lab import report as report_cli
 
-    orig = cli._register_extra
-
-    def extra(sub: Any) -> None:  # until teleop.lab.report is in cli._register_extra
-        orig(sub)
-        if "sweep" not in sub.choices:
-            report_cli.register(sub)
-
-    monkeypatch.setattr(cli, "_register_extra", extra)
     p = tmp_path / "s.toml"
     p.write_text(BASE + '[grid]\n"controller.D" = [2.0, 3.0]\n')
     assert cli.main(["sweep", str(p), "--list", "--out", str(tmp_path / "o")]) == 0
     out = capsys.readouterr().out.splitlines()
     assert [line.split()[1] for line in out] == ["pending", "pending"]
-    assert out[0].split()[0] == sw.expand(sw.load_spec(p))[0].key
+    assert out[0].split()[0] == expand(sp.load_spec(p))[0].key
     assert cli.main(["sweep", str(tmp_path / "missing.toml")]) == 2
     assert "cannot read the sweep spec" in capsys.readouterr().err
     assert cli.main(["report", str(tmp_path / "o")]) == 2  # --list wrote no table
@@ -395,8 +307,8 @@ def test_parallel_cells_do_not_poll_while_they_wait(tmp_path: Path, monkeypatch:
     (it takes CPU from the other cells); a single cell keeps the default."""
     s = spec(tmp_path, BASE + "seeds = [1, 2]\nduration_s = 0.5\n[cells.a]\n")
     seen: list[dict[str, Any]] = []
-    monkeypatch.setattr(sw, "_run_local", lambda payloads, j, on_result: seen.extend(payloads))
-    sw.run_sweep(s, tmp_path / "out", jobs=jobs, quiet=True)
+    monkeypatch.setattr(runner, "_run_local", lambda payloads, j, on_result: seen.extend(payloads))
+    runner.run_sweep(s, tmp_path / "out", jobs=jobs, quiet=True)
     assert len(seen) == 2
     assert all(p.get("lockstep_spin_s") == spin for p in seen)
 

@@ -146,7 +146,7 @@ def _register_extra(sub: Any) -> None:
     import importlib
 
     for mod in ("teleop.cli.design", "teleop.cli.run", "teleop.cli.replay",
-                "teleop.lab.report"):
+                "teleop.cli.sweep", "teleop.cli.report"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:
