@@ -57,6 +57,12 @@ class Doc:
         self.lines.append(" ".join(t.strip() for t in text))
         self.lines.append("")
 
+    def section(self, results: Path, name: str) -> Report:
+        """An experiment's results, and its heading (the sweep's title)."""
+        rep = Report(results / name)
+        self.p(f"## {rep.title}")
+        return rep
+
     def figure(self, rep: Report, name: str, cfg: Mapping[str, Any]) -> str:
         path = self.img / f"{name}.png"
         cap = figure_fn(cfg, name)(rep, cfg, path)
@@ -106,14 +112,13 @@ def _at_start(rows: Sequence[Row]) -> bool:
 
 
 def e1(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e1_confinement")
+    rep = doc.section(results, "e1_confinement")
     rows = _ok(rep.rows)
     cert = [r for r in rows if r.get("bounds.feasible")]
     env = _sum(cert, "violations.envelope_ticks")
     si = _sum(cert, "violations.outside_S_I_ticks")
     vo = _sum(cert, "violations.V_over_bound_ticks")
     age = _sum(cert, "violations.age_over_dbar_ticks")
-    doc.p(f"## {rep.title}")
     doc.p("**Claim** (Theorem 2 and Corollary 2, corrected constants): with certified gains, for "
           "every delay with 0 <= d(t) <= dbar, ‖q_m − q_s‖ stays under the envelope "
           "sqrt(6/p′ (e^{−κt} V0 + τ²/(4κω))) at every t, hence in S_I, and V(t) stays under "
@@ -166,9 +171,8 @@ def e1(doc: Doc, results: Path) -> None:
 
 
 def e2(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e2_decay")
+    rep = doc.section(results, "e2_decay")
     rows = _ok(rep.rows)
-    doc.p(f"## {rep.title}")
     doc.p("**Claim:** with zero input (the operator has let go, free space) eq. 57 gives "
           "V(t) ≤ V(t_r) e^{−κ(t − t_r)} after the release time t_r, so V decays at least at "
           "rate κ, and ‖q_m − q_s‖ ≤ sqrt(6V/p′) at least at rate κ/2.")
@@ -294,9 +298,8 @@ def e3(doc: Doc, results: Path) -> None:
 
 
 def e4(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e4_compare")
+    rep = doc.section(results, "e4_compare")
     rows = _ok(rep.rows)
-    doc.p(f"## {rep.title}")
     doc.p("**Question:** on the same channel and the same operator input, how do the "
           "controllers compare in position error (free motion and wall contact) and in what "
           "the operator feels (the master's control torque, the only force the hand gets)?")
@@ -347,10 +350,9 @@ def e4(doc: Doc, results: Path) -> None:
 
 
 def e5(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e5_assumptions")
+    rep = doc.section(results, "e5_assumptions")
     rows = rep.rows
     ok = _ok(rows)
-    doc.p(f"## {rep.title}")
     doc.p("**Question:** the certificate assumes A.1 (delay ≤ dbar), A.2 (bounded inputs), "
           "unlimited torque and exact gravity compensation. What happens to the bounds it "
           "draws when one of them breaks?")
@@ -415,9 +417,8 @@ def e5(doc: Doc, results: Path) -> None:
 
 
 def e6(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e6_conservatism")
+    rep = doc.section(results, "e6_conservatism")
     rows = [r for r in _ok(rep.rows) if r.get("bounds.feasible")]
-    doc.p(f"## {rep.title}")
     doc.p("**Question:** how far inside S_A does the error sit when the inputs are at their "
           "bounds, and how do the paper's printed constants compare with the corrected ones?")
     doc.p("**Setup.**", str(rep.index.get("description") or ""))
@@ -484,10 +485,9 @@ def _dbar_line(scenario: Path, overrides: Mapping[str, Any]) -> tuple[float, flo
 
 
 def e7(doc: Doc, results: Path) -> None:
-    rep = Report(results / "e7_blind_spot")
+    rep = doc.section(results, "e7_blind_spot")
     rows = rep.rows
     ok = _ok(rows)
-    doc.p(f"## {rep.title}")
     doc.p("**Claim under test:** the paper's printed Theorem 2 (eq. 44, with the delay factor "
           "dbar/(4e^{γ dbar})) certifies gains at long delay bounds when γ is large. THEORY.md "
           "(erratum 5) says the right factor is (e^{γ dbar} − 1)/(4γ), which grows instead.")

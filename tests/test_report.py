@@ -153,3 +153,24 @@ def test_lockstep_summaries_without_timing_are_fine() -> None:
     s["timing"] = {}
     assert warnings(s) == []
     assert len(warnings({**s, "violations": {"age_over_dbar_ticks": 1}})) == 1
+
+
+def test_the_results_page_draws_through_the_report_figures(tmp_path: Path) -> None:
+    # experiments/write_results.py is not a package module: load it by path
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    sp = importlib.util.spec_from_file_location("write_results",
+                                                root / "experiments" / "write_results.py")
+    assert sp is not None and sp.loader is not None
+    wr = importlib.util.module_from_spec(sp)
+    sp.loader.exec_module(wr)
+    folder = synthetic_results(tmp_path)
+    doc = wr.Doc(tmp_path / "docs")
+    rep = doc.section(folder.parent, folder.name)
+    cap = doc.figure(rep, "x_bars", {"kind": "bars", "title": "T", "caption": "C"})
+    assert cap == "C"
+    assert doc.lines == ["## spec", "", "![T](img/results/x_bars.png)", "", "*C*", ""]
+    assert _png_size(tmp_path / "docs" / "img" / "results" / "x_bars.png")[0] > 300
+    with pytest.raises(ConfigError, match="x_pie: unknown kind 'pie'"):
+        doc.figure(rep, "x_pie", {"kind": "pie"})
