@@ -101,6 +101,7 @@ def test_bad_specs_name_the_problem(tmp_path: Path, text: str, needle: str) -> N
     with pytest.raises(ConfigError, match=None) as ei:
         expand(spec(tmp_path, text))
     assert needle in str(ei.value)
+    assert "\n" not in str(ei.value)  # one line, as the command line prints it
 
 
 def test_two_cells_with_the_same_scenario_are_an_error(tmp_path: Path) -> None:
@@ -256,13 +257,12 @@ def test_real_sweep_two_jobs_then_resume_then_dask(tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   host="127.0.0.1", dashboard_address=None) as cluster:
-        rows_d = runner.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
-                                   "d.toml"), tmp_path / "dask",
-                              scheduler=cluster.scheduler_address, quiet=True)
+        s_d = spec(tmp_path, TINY.replace("keep_recordings = true", ""), "d.toml")
+        rows_d = runner.run_sweep(s_d, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                                  quiet=True)
         if any(r["status"] == "incomplete" for r in rows_d):
-            rows_d = runner.run_sweep(spec(tmp_path, TINY.replace("keep_recordings = true", ""),
-                                       "d.toml"), tmp_path / "dask",
-                                  scheduler=cluster.scheduler_address, quiet=True)
+            rows_d = runner.run_sweep(s_d, tmp_path / "dask",
+                                      scheduler=cluster.scheduler_address, quiet=True)
     assert [r["status"] for r in rows_d] == ["ok", "ok"]
     assert [r["trajectory_digest"] for r in rows_d] == [r["trajectory_digest"] for r in rows]
     assert not any((tmp_path / "dask" / "cells").glob("*/recording.rrd"))
@@ -280,12 +280,12 @@ def test_uncertified_cell_is_refused_unless_allowed(tmp_path: Path) -> None:
     (r,) = runner.run_sweep(spec(tmp_path, text), tmp_path / "a", quiet=True)
     assert r["status"] == "refused" and "allow-uncertified" in str(r.get("message"))
     assert r.get("bounds.feasible") is None  # no summary: nothing ran
-    (r2,) = runner.run_sweep(spec(tmp_path, BASE + "allow_uncertified = true\n" + body, "b.toml"),
-                         tmp_path / "a", quiet=True)
+    (r2,) = runner.run_sweep(spec(tmp_path, BASE + "allow_uncertified = true\n" + body,
+                                  "b.toml"), tmp_path / "a", quiet=True)
     assert r2["status"] == "ok" and r2["bounds.feasible"] is False
 
 
-def test_cli_sweep_list_and_bad_spec(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_cli_sweep_list_and_bad_spec(tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     import teleop.cli.main as cli
 
