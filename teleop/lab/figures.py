@@ -39,7 +39,7 @@ series are here, those drawn from the table's columns in ``charts.py``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,84 +66,122 @@ def _bound_name(stem: str, bound: str, s: Mapping[str, np.ndarray]) -> str:
     return f"{stem}_paper" if bound == "paper" else stem
 
 
-def fig_timeseries(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:
-    plt = pyplot()
-    rows = [r for r in rep.select(cfg.get("cells")) if r.get("status") in FINISHED]
-    rows = [r for r in rows if rep.series(r["key"]) is not None]
-    if not rows:
-        raise ConfigError("timeseries: no finished cell with a series")
-    withV = bool(cfg.get("V", False)) and any("V" in (rep.series(r["key"]) or {}) for r in rows)
-    log = bool(cfg.get("log", False))
-    bound = str(cfg.get("bound", "own"))
-    fig, axes = plt.subplots(2 if withV else 1, 1, figsize=(12.5, 7.4 if withV else 4.8),
-                             sharex=True, squeeze=False)
-    ax = axes[0, 0]
-    cols = colors(len(rows))
+_ENVELOPES = {"envelope": "envelope (eq. 61, 6/p′)",
+              "envelope_claim": "claimed envelope (certificate at the claimed dbar)",
+              "envelope_paper": "paper's envelope (printed κ, 4/p′)"}
+_V_BOUNDS = {"V_bound": "bound e^(−κt) V0 + τ²/(4κω) (eq. 61)",
+             "V_bound_claim": "claimed bound (eq. 61 at the claimed dbar)",
+             "V_bound_paper": "the paper's bound (eq. 61, printed κ)"}
+
+
+def _draw_envelopes(ax: Any, rep: Report, rows: Sequence[Mapping[str, Any]],
+                    series: Sequence[Mapping[str, np.ndarray]], cols: Sequence[Any],
+                    cfg: Mapping[str, Any], bound: str) -> bool:
+    """The error envelope of each cell, or one black line when they all have the same; whether
+    they do."""
     env_keys: set[tuple[float, ...]] = set()
-    radii: list[dict[str, float]] = []
-    t_rel = None
-    tmax = 0.0
-    for r, c in zip(rows, cols, strict=True):
-        s = rep.series(r["key"])
-        assert s is not None
-        t = s["t"]
-        tmax = max(tmax, float(t[-1]))
-        ax.plot(t, s["err"], color=c, lw=1.3,
-                label=f"‖q_m − q_s‖, {rep.label(r, cfg.get('label'))}")
-        env_name = _bound_name("envelope", bound, s)
-        env = s[env_name]
+    for s in series:
+        env = s[_bound_name("envelope", bound, s)]
         if np.all(np.isfinite(env)):
             env_keys.add(tuple(np.round(env[:: max(1, len(env) // 20)], 9)))
-        radii.append(_radii(s))
-        rel = r.get("m.decay.release_s")
-        if rel is not None:
-            t_rel = float(rel)
     same = len(env_keys) <= 1
-    for r, c in zip(rows, cols, strict=True):
-        s = rep.series(r["key"])
-        assert s is not None
+    for r, s, c in zip(rows, series, cols, strict=True):
         env_name = _bound_name("envelope", bound, s)
         env = s[env_name]
         if not np.all(np.isfinite(env)):
             continue
-        what = {"envelope": "envelope (eq. 61, 6/p′)",
-                "envelope_claim": "claimed envelope (certificate at the claimed dbar)",
-                "envelope_paper": "paper's envelope (printed κ, 4/p′)"}[env_name]
+        what = _ENVELOPES[env_name]
         if same:
             ax.plot(s["t"], env, color="k", ls="--", lw=1.6, label=what)
             break
         ax.plot(s["t"], env, color=c, ls="--", lw=1.0,
                 label=f"{what}, {rep.label(r, cfg.get('label'))}" if len(rows) <= 4 else None)
     if cfg.get("paper_envelope", False) and bound != "paper":
-        s = rep.series(rows[0]["key"])
-        assert s is not None
+        s = series[0]
         if np.all(np.isfinite(s["envelope_paper"])):
             ax.plot(s["t"], s["envelope_paper"], color="0.45", ls=":", lw=1.6,
                     label="paper's envelope as printed (4/p′)")
+    return same
+
+
+def _draw_sets(ax: Any, rows: Sequence[Mapping[str, Any]],
+               series: Sequence[Mapping[str, np.ndarray]], bound: str, log: bool
+               ) -> float | None:
+    """The S_A and S_I bands (the largest r_I and the smallest r_A of the cells); r_I, or None
+    when no cell has finite radii."""
+    radii = [_radii(s) for s in series]
     fin = [rr for rr in radii if math.isfinite(rr["r_I"])]
-    if fin:
-        key = "claim" if bound == "claim" else ""
+    if not fin:
+        return None
+    if bound == "claim":
+        r_I = max(num(r.get("m.claim.r_I")) for r in rows)
+        r_A = min(num(r.get("m.claim.r_A")) for r in rows)
+    else:
         suffix = "_paper" if bound == "paper" else ""
         r_I = max(rr["r_I" + suffix] for rr in fin)
         r_A = min(rr["r_A" + suffix] for rr in fin)
-        if key:
-            r_I = max(num(r.get("m.claim.r_I")) for r in rows)
-            r_A = min(num(r.get("m.claim.r_A")) for r in rows)
-        lo = 1e-4 if log else 0.0
-        which = {"paper": " (as printed)", "claim": " (claimed)"}.get(bound, "")
-        ax.axhspan(lo, r_A, color="tab:blue", alpha=0.08,
-                   label=f"S_A{which}: ‖e‖ ≤ r_A = {r_A:.3g} rad")
-        ax.axhspan(r_A, r_I, color="tab:green", alpha=0.10,
-                   label=f"S_I{which}: ‖e‖ ≤ r_I = {r_I:.3g} rad")
-        ax.axhline(r_A, color="tab:blue", lw=0.8)
-        ax.axhline(r_I, color="tab:green", lw=0.8)
-        ax.annotate(f"r_I = {r_I:.3g} rad", (0.0, r_I), xycoords=("axes fraction", "data"),
-                    xytext=(4, 2), textcoords="offset points", va="bottom", fontsize=8,
-                    color="darkgreen")
-        ax.annotate(f"r_A = {r_A:.3g} rad", (0.0, r_A), xycoords=("axes fraction", "data"),
-                    xytext=(4, -2), textcoords="offset points", va="top", fontsize=8,
-                    color="tab:blue")
-    if t_rel is not None:
+    lo = 1e-4 if log else 0.0
+    which = {"paper": " (as printed)", "claim": " (claimed)"}.get(bound, "")
+    ax.axhspan(lo, r_A, color="tab:blue", alpha=0.08,
+               label=f"S_A{which}: ‖e‖ ≤ r_A = {r_A:.3g} rad")
+    ax.axhspan(r_A, r_I, color="tab:green", alpha=0.10,
+               label=f"S_I{which}: ‖e‖ ≤ r_I = {r_I:.3g} rad")
+    ax.axhline(r_A, color="tab:blue", lw=0.8)
+    ax.axhline(r_I, color="tab:green", lw=0.8)
+    ax.annotate(f"r_I = {r_I:.3g} rad", (0.0, r_I), xycoords=("axes fraction", "data"),
+                xytext=(4, 2), textcoords="offset points", va="bottom", fontsize=8,
+                color="darkgreen")
+    ax.annotate(f"r_A = {r_A:.3g} rad", (0.0, r_A), xycoords=("axes fraction", "data"),
+                xytext=(4, -2), textcoords="offset points", va="top", fontsize=8,
+                color="tab:blue")
+    return r_I
+
+
+def _draw_V(axv: Any, rep: Report, rows: Sequence[Mapping[str, Any]],
+            series: Sequence[Mapping[str, np.ndarray]], cols: Sequence[Any],
+            cfg: Mapping[str, Any], bound: str, same: bool) -> None:
+    """V(t) of each cell against its bound (one black line when the cells share it)."""
+    drawn = False
+    for r, s, c in zip(rows, series, cols, strict=True):
+        if "V" not in s:
+            continue
+        axv.plot(s["t"], s["V"], color=c, lw=1.3, label=f"V(t), {rep.label(r, cfg.get('label'))}")
+        vb_name = _bound_name("V_bound", bound, s)
+        if not same or not drawn:
+            axv.plot(s["t"], s[vb_name], color="k" if same else c, ls="--", lw=1.4,
+                     label=_V_BOUNDS[vb_name] if not drawn else None)
+            drawn = True
+    axv.set_yscale("log")
+    axv.set_ylabel("V [J]")
+    axv.set_title("Lyapunov–Krasovskii functional V (eq. 35) against its bound")
+    axv.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+
+
+def fig_timeseries(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:
+    """The error norm of each cell over time with the envelope and the S_I / S_A bands; with
+    ``V = true`` a second panel of V against its bound. ``bound``: "own" (each cell's
+    certificate), "paper" (the printed constants) or "claim" (the SPEC's [claim])."""
+    rows = [r for r in rep.select(cfg.get("cells")) if r.get("status") in FINISHED]
+    pairs = [(r, s) for r in rows if (s := rep.series(r["key"])) is not None]
+    if not pairs:
+        raise ConfigError("timeseries: no finished cell with a series")
+    rows = [r for r, _ in pairs]
+    series = [s for _, s in pairs]
+    withV = bool(cfg.get("V", False)) and any("V" in s for s in series)
+    log = bool(cfg.get("log", False))
+    bound = str(cfg.get("bound", "own"))
+    fig, axes = pyplot().subplots(2 if withV else 1, 1, figsize=(12.5, 7.4 if withV else 4.8),
+                                  sharex=True, squeeze=False)
+    ax = axes[0, 0]
+    cols = colors(len(rows))
+    for r, s, c in zip(rows, series, cols, strict=True):
+        ax.plot(s["t"], s["err"], color=c, lw=1.3,
+                label=f"‖q_m − q_s‖, {rep.label(r, cfg.get('label'))}")
+    same = _draw_envelopes(ax, rep, rows, series, cols, cfg, bound)
+    r_I = _draw_sets(ax, rows, series, bound, log)
+    releases = [float(rel) for r in rows if (rel := r.get("m.decay.release_s")) is not None]
+    if releases:
+        t_rel = releases[-1]
         for a in axes[:, 0]:
             a.axvline(t_rel, color="k", ls=":", lw=1)
         ax.annotate("operator lets go", (t_rel, 1.0), xycoords=("data", "axes fraction"),
@@ -151,43 +189,21 @@ def fig_timeseries(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:
     ax.set_ylabel("‖q_m − q_s‖ [rad]")
     if log:
         ax.set_yscale("log")
-        lo_data = min(float(np.nanmin(np.maximum((rep.series(r["key"]) or {})["err"], 1e-12)))
-                      for r in rows)
-        hi = max(r_I if fin else 1.0, max(num(r.get("error.max")) for r in rows))
+        lo_data = min(float(np.nanmin(np.maximum(s["err"], 1e-12))) for s in series)
+        hi = max(r_I if r_I is not None else 1.0, max(num(r.get("error.max")) for r in rows))
         ax.set_ylim(max(lo_data * 0.5, 1e-5), hi * 2.0)
     else:
         ax.set_ylim(0, None)
-    ax.set_xlim(0, tmax)
+    ax.set_xlim(0, max(float(s["t"][-1]) for s in series))
     ax.set_title(cfg.get("title", f"{rep.title}: master-slave error against the sets"))
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     if withV:
-        axv = axes[1, 0]
-        drawn = False
-        for r, c in zip(rows, cols, strict=True):
-            s = rep.series(r["key"])
-            assert s is not None
-            if "V" not in s:
-                continue
-            axv.plot(s["t"], s["V"], color=c, lw=1.3,
-                     label=f"V(t), {rep.label(r, cfg.get('label'))}")
-            vb_name = _bound_name("V_bound", bound, s)
-            if not same or not drawn:
-                vlab = {"V_bound": "bound e^(−κt) V0 + τ²/(4κω) (eq. 61)",
-                        "V_bound_claim": "claimed bound (eq. 61 at the claimed dbar)",
-                        "V_bound_paper": "the paper's bound (eq. 61, printed κ)"}[vb_name]
-                axv.plot(s["t"], s[vb_name], color="k" if same else c, ls="--", lw=1.4,
-                         label=vlab if not drawn else None)
-                drawn = True
-        axv.set_yscale("log")
-        axv.set_ylabel("V [J]")
-        axv.set_title("Lyapunov–Krasovskii functional V (eq. 35) against its bound")
-        axv.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+        _draw_V(axes[1, 0], rep, rows, series, cols, cfg, bound, same)
     axes[-1, 0].set_xlabel("time [s]")
     over = sum(int(v) for r in rows
                if math.isfinite(v := num(r.get("violations.envelope_ticks"))))
     return finish(fig, path, cfg, f"Error norm over time for {len(rows)} cell(s) with the "
                   f"envelope and the S_I/S_A bands; {over} tick(s) over the envelope in all.")
-
 
 
 def fig_decay(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:

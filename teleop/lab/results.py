@@ -122,7 +122,7 @@ class Results:
                     variant=cell.variant, recording="recording.rrd"
                     if res.get("recording") is not None else None)
         tmp = d / "result.json.tmp"
-        tmp.write_text(json.dumps(keep, indent=1, default=json_default))
+        tmp.write_text(json.dumps(keep, indent=1, default=_json_default))
         tmp.replace(d / "result.json")  # a killed sweep never leaves half a result
         return keep
 
@@ -147,7 +147,7 @@ class Results:
             "cells": [{"key": c.key, "name": c.name, "variant": c.variant, "params": c.params,
                        "seed": c.seed} for c in cells],
         }
-        (self.dir / "sweep.json").write_text(json.dumps(idx, indent=1, default=json_default))
+        (self.dir / "sweep.json").write_text(json.dumps(idx, indent=1, default=_json_default))
 
     def write_table(self, cells: Sequence[Cell]) -> list[dict[str, Any]]:
         rows = [row_of(c, self.result(c.key)) for c in cells]
@@ -157,7 +157,7 @@ class Results:
                 if k not in cols:
                     cols.append(k)
         (self.dir / "results.json").write_text(json.dumps({"columns": cols, "rows": rows},
-                                                          indent=1, default=json_default))
+                                                          indent=1, default=_json_default))
         with (self.dir / "results.csv").open("w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
             w.writeheader()
@@ -181,7 +181,7 @@ def git_state() -> dict[str, Any] | None:
         return None
 
 
-def json_default(x: Any) -> Any:
+def _json_default(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, np.ndarray):
