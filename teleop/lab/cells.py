@@ -186,51 +186,49 @@ def expand(spec: SweepSpec) -> list[Cell]:
         return ",".join(k if _short(k) in collide else _short(k) for k in keys)
 
     cells: list[Cell] = []
-    for var in variants:
-        for gvals in itertools.product(*(a.values for a in grid)):
-            for svals in itertools.product(*(a.values for a in scales)):
-                for seed in seeds:
-                    data = copy_data(base)
-                    for k, v in spec.set.items():
-                        set_dotted(data, k, v)
-                    params: dict[str, Any] = {}
-                    label: list[str] = [var.name] if var else []
-                    if var is not None:
-                        for k in var.unset:
-                            unset_dotted(data, k)
-                        for k, v in var.set.items():
-                            set_dotted(data, k, v)
-                    for ax, v in zip(grid, gvals, strict=True):
-                        vs = [v] if len(ax.keys) == 1 else list(v)
-                        for k, x in zip(ax.keys, vs, strict=True):
-                            set_dotted(data, k, x)
-                        params[ax.column] = _label_value(v) if isinstance(v, str | list) else v
-                        label.append(f"{names(ax.keys)}={_label_value(v)}")
-                    if spec.duration_s is not None:
-                        set_dotted(data, "run.duration_s", spec.duration_s)
-                    set_dotted(data, "run.clock", "lockstep")
-                    set_dotted(data, "run.seed", int(seed))
-                    where = f"{spec.path}: cell {' '.join(label + [f'seed={seed}'])}"
-                    if scales:
-                        # a factor multiplies the resolved value (a model default included)
-                        resolved = _validate(data, where)
-                        for ax, f in zip(scales, svals, strict=True):
-                            for k in ax.keys:
-                                cur = get_dotted(resolved, k)
-                                if cur is None:
-                                    raise ConfigError(f"{where}: [scale] {k}: no such value "
-                                                      f"in the scenario")
-                                set_dotted(data, k, _scaled(cur, float(f), k))
-                            params[ax.column] = f
-                            label.append(f"{names(ax.keys)}x{fmt_value(float(f))}")
-                    eff = _validate(data, where)
-                    files = _files_of(eff)
-                    claim = claim_scenario(eff, spec.claim, where + " [claim]") \
-                        if spec.claim is not None else None
-                    name = " ".join(label + [f"seed={seed}"])
-                    cells.append(Cell(len(cells), name, var.name if var else None, params,
-                                      int(seed), eff, files, cell_key(eff, files, spec.claim),
-                                      claim, spec))
+    # variants outermost, seeds innermost (the order of the results table)
+    for var, gvals, svals, seed in itertools.product(
+            variants, itertools.product(*(a.values for a in grid)),
+            itertools.product(*(a.values for a in scales)), seeds):
+        data = copy_data(base)
+        for k, v in spec.set.items():
+            set_dotted(data, k, v)
+        params: dict[str, Any] = {}
+        label: list[str] = [var.name] if var else []
+        if var is not None:
+            for k in var.unset:
+                unset_dotted(data, k)
+            for k, v in var.set.items():
+                set_dotted(data, k, v)
+        for ax, v in zip(grid, gvals, strict=True):
+            vs = [v] if len(ax.keys) == 1 else list(v)
+            for k, x in zip(ax.keys, vs, strict=True):
+                set_dotted(data, k, x)
+            params[ax.column] = _label_value(v) if isinstance(v, str | list) else v
+            label.append(f"{names(ax.keys)}={_label_value(v)}")
+        if spec.duration_s is not None:
+            set_dotted(data, "run.duration_s", spec.duration_s)
+        set_dotted(data, "run.clock", "lockstep")
+        set_dotted(data, "run.seed", int(seed))
+        where = f"{spec.path}: cell {' '.join(label + [f'seed={seed}'])}"
+        if scales:
+            # a factor multiplies the resolved value (a model default included)
+            resolved = _validate(data, where)
+            for ax, f in zip(scales, svals, strict=True):
+                for k in ax.keys:
+                    cur = get_dotted(resolved, k)
+                    if cur is None:
+                        raise ConfigError(f"{where}: [scale] {k}: no such value in the scenario")
+                    set_dotted(data, k, _scaled(cur, float(f), k))
+                params[ax.column] = f
+                label.append(f"{names(ax.keys)}x{fmt_value(float(f))}")
+        eff = _validate(data, where)
+        files = _files_of(eff)
+        claim = claim_scenario(eff, spec.claim, where + " [claim]") \
+            if spec.claim is not None else None
+        name = " ".join(label + [f"seed={seed}"])
+        cells.append(Cell(len(cells), name, var.name if var else None, params, int(seed), eff,
+                          files, cell_key(eff, files, spec.claim), claim, spec))
     keys = [c.key for c in cells]
     if len(set(keys)) != len(keys):
         dup = next(k for k in keys if keys.count(k) > 1)
