@@ -37,7 +37,7 @@ TELE_BATCH = 100  # ticks per telemetry batch (teleop.site.process.TELE_BATCH)
 def site_loop(plan, n_ticks: int, mode: str, rrd: str | None):  # type: ignore[no-untyped-def]
     """One site (master) ticking alone against a still remote, logging per `mode`."""
     from master_site.operators import make_operator
-    from teleop.recording.recorder import AsyncRecorder, Recorder
+    from teleop.recording.writer import AsyncRecorder, Recorder
     from teleop.robot.arm import Robot
     from teleop.site.engine import ReleaseBuffer, SiteEngine
 

@@ -64,7 +64,7 @@ def main() -> int:
             samples.append((time.monotonic() - t0, {k: rss_kib(v) for k, v in procs.items()}))
             time.sleep(10.0)
         print(f"teleop run exited {p.returncode}")
-        from teleop.recording.recorder import read_recording
+        from teleop.recording.reader import read_recording
 
         data = read_recording(rrd)
     print(f"\n{'minute':>6s} " + " ".join(f"{s + ' misses':>15s}" for s in ("master", "slave")))

@@ -7,7 +7,7 @@ and on, and the middleman's release precision, from the same runs (interleaved, 
 Recording = Rerun logging by the launcher (``teleop run --save``): the sites and the middleman
 do not log themselves, so "on" measures what the observer's logging costs the control loops
 through the shared cores. RECORDING HOOK: when the sites log (an ``AsyncRecorder`` per site, see
-``teleop.recording.recorder``), add its flag to ``RECORDING_ARGS["on"]`` and nothing else
+``teleop.recording.writer``), add its flag to ``RECORDING_ARGS["on"]`` and nothing else
 changes here;
 ``bench/logging_cost.py`` measures the in-loop cost of that logging directly.
 

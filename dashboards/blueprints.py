@@ -54,9 +54,8 @@ def _events() -> rrb.TextLogView:
 
 
 #: the 3D camera: behind the two bases (master at +y on the left, slave at -y on the right, see
-#: teleop.recording.recorder.WORLD_OFFSET_M), raised so that a planar arm (z = 0) and an
-#: upright one both
-#: show; the robots reach along +x
+#: teleop.recording.world.WORLD_OFFSET_M), raised so that a planar arm (z = 0) and an upright
+#: one both show; the robots reach along +x
 EYE_POSITION = (-1.4, 0.0, 5.0)
 EYE_TARGET = (0.9, 0.0, 0.0)
 

@@ -42,7 +42,7 @@ def delay_trace(path: Path, *, seed: int = 2024, duration_s: float = 12.0) -> No
 
 
 def operator_trace(scenario: Path, out: Path) -> None:
-    from teleop.recording.recorder import read_recording
+    from teleop.recording.reader import read_recording
 
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "run.rrd"

@@ -188,7 +188,7 @@ class Replay(Operator):
             raise ConfigError("operator.trace: model = 'replay' needs a CSV trace path "
                               "(or a run's .rrd)")
         if str(cfg.trace).endswith(".rrd"):  # the master's tau_ext of a recorded run
-            from teleop.recording.recorder import operator_trace_of
+            from teleop.recording.stored import operator_trace_of
 
             try:
                 self.t, self.vals = operator_trace_of(cfg.trace)

@@ -43,11 +43,11 @@ def record(scenario: Path, out: Path, timeout_s: float) -> None:
 
 
 def serve(rrd: Path, rbl: Path, log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    from teleop.recording.recorder import (
+    from teleop.recording.viewer import (
         SERVER_START_TIMEOUT_S,
-        _wait_port,
         free_port,
         rerun_cli_path,
+        wait_port,
     )
 
     grpc, web = free_port(), free_port()
@@ -56,8 +56,8 @@ def serve(rrd: Path, rbl: Path, log: Path) -> tuple[subprocess.Popen[bytes], str
     proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log.open("wb"),
                             stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        _wait_port("127.0.0.1", web, SERVER_START_TIMEOUT_S, proc)
-        _wait_port("127.0.0.1", grpc, SERVER_START_TIMEOUT_S, proc)
+        wait_port("127.0.0.1", web, SERVER_START_TIMEOUT_S, proc)
+        wait_port("127.0.0.1", grpc, SERVER_START_TIMEOUT_S, proc)
     except BaseException:
         stop(proc)
         raise

@@ -42,7 +42,7 @@ STABLE_SHOTS = 2
 SCREENSHOT_TIMEOUT_S = 60.0
 CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome")
 
-# the tracking dashboard's colours (teleop.recording.recorder: _BAND_I, _BAND_A, _BOUND)
+# the tracking dashboard's colours (teleop.recording.columns: BAND_I, BAND_A, BOUND)
 S_I_RGB = (60, 160, 60)
 S_A_RGB = (40, 110, 200)
 BOUND_RGB = (200, 60, 60)

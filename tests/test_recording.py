@@ -1,13 +1,12 @@
 """Rerun recordings: what a run logs is there, lossless, and enough to recompute its summary.
 
 One short single-process run (demo scenario, 1 s) is logged the way the sites and the launcher
-will log it (100-tick batches per site, the joined view in ranges, the middleman's records),
-then read back with ``rerun.chunk.RrdReader``. Also: a headless ``spawn`` returns at once, the
-dashboards regenerate and load, the writer thread drops instead of blocking, per-process files
-merge into one recording, and the CLI summarizes a recording. What a new run takes from a
-recording: its scenario (``teleop run --from``) and its operator torque (the ``replay`` model,
-which reproduces the recorded run bit for bit against the same controller). The real processes
-(``teleop run --save/--serve/--spawn``, a browser) are in ``test_viewer.py``.
+log it (100-tick batches per site, the joined view in ranges, the middleman's records), then
+read back with ``rerun.chunk.RrdReader`` (``teleop.recording.writer`` / ``reader``). Also: the
+writer thread drops instead of blocking, per-process files merge into one recording, the
+dashboards regenerate and load, and the CLI summarizes a recording. The viewer process is in
+``test_viewer_server.py``, what a new run takes from a recording in ``test_stored.py``, the real
+processes (``teleop run --save/--serve/--spawn``, a browser) in ``test_viewer.py``.
 """
 
 from __future__ import annotations
@@ -17,43 +16,32 @@ import io
 import json
 import math
 import threading
-import time
-import urllib.request
 from contextlib import redirect_stdout
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from recorded import BATCH, DEMO, OVERRIDES, ROOT, demo_plan, log_run
 from rerun.chunk import RrdReader
 
 from teleop import __version__
 from teleop.net import wire
+from teleop.net.roles import direction_in
+from teleop.observe.joiner import LiveJoiner
 from teleop.observe.summary import summarize
 from teleop.observe.telemetry import JointView, SiteTrace
-from teleop.plan import Plan, make_plan
+from teleop.plan import Plan
 from teleop.recording import entities as ent
-from teleop.recording.recorder import (
-    AsyncRecorder,
-    LiveJoiner,
-    Recorder,
-    ViewerServer,
-    merge_recordings,
-    read_recording,
-    summarize_recording,
-)
-from teleop.scenario import parse_scenario
+from teleop.recording.reader import read_recording, summarize_recording
+from teleop.recording.viewer import merge_recordings
+from teleop.recording.writer import AsyncRecorder, Recorder
 from teleop.site.loop import run_single
-
-ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "scenarios" / "demo.toml"
-OVERRIDES = {"run.duration_s": 1.0}
-BATCH = 100  # ticks per telemetry batch, as the sites send them
 
 
 @pytest.fixture(scope="module")
 def plan() -> Plan:
-    return make_plan(parse_scenario(DEMO.read_text(), overrides=OVERRIDES, path=DEMO))
+    return demo_plan()
 
 
 @pytest.fixture(scope="module")
@@ -74,24 +62,11 @@ def _netrecs(start: int, n: int) -> wire.NetRecords:
         released_seq=[], lateness_s=[], rejected={"bad_token": 2})
 
 
-def _log_run(rec: Recorder, plan: Plan, view: JointView, *, upto: int | None = None) -> None:
-    rec.log_metadata(plan, overrides=OVERRIDES)
-    rec.log_world(plan)
-    n = len(view.t) if upto is None else upto
-    for tr in (view.master, view.slave):
-        for a in range(0, n, BATCH):
-            rec.log_site_batch(tr.slice(a, min(a + BATCH, n)))
-    for a in range(0, n, BATCH):
-        b = min(a + BATCH, n)
-        rec.log_joint(JointView(view.master.slice(a, b), view.slave.slice(a, b), view.dt_s, 0),
-                      plan)
-
-
 @pytest.fixture(scope="module")
 def rrd(tmp_path_factory: pytest.TempPathFactory, plan: Plan, view: JointView) -> Path:
     path = tmp_path_factory.mktemp("rec") / "run.rrd"
     with Recorder(save=path, run_id="test-run", role="test", out=io.StringIO()) as rec:
-        _log_run(rec, plan, view)
+        log_run(rec, plan, view)
         rec.log_net_records("master_to_slave", _netrecs(0, 500))
         rec.log_net_records("master_to_slave", _netrecs(500, 1000))  # counts accumulate
     return path
@@ -119,7 +94,7 @@ def test_streams_exist_with_lengths(rrd: Path, view: JointView) -> None:
             assert _rows(ch[ent.site_vector(site, f)]) == N, f
         assert _rows(ch[ent.site_flags(site)]) == N
         assert _rows(ch[ent.timing_period(site)]) == N
-        assert _rows(ch[ent.delay_age(ent.direction_into(site))]) == N
+        assert _rows(ch[ent.delay_age(direction_in(site))]) == N
         assert _rows(ch[ent.data(site, "M")]) == N
         for j in ("joint1", "joint2"):  # 3D at 50 Hz
             assert _rows(ch[ent.world_joint(site, j)]) == N // 20
@@ -190,7 +165,7 @@ def test_net_records(rrd: Path) -> None:
 def test_partial_recording_is_reported(tmp_path: Path, plan: Plan, view: JointView) -> None:
     path = tmp_path / "partial.rrd"
     with Recorder(save=path, run_id="partial", out=io.StringIO()) as rec:
-        _log_run(rec, plan, view, upto=600)
+        log_run(rec, plan, view, upto=600)
     s = summarize_recording(read_recording(path))
     assert not s["complete"]
     assert s["recording"]["missing_ticks"] == 400 and s["ticks"] == 600
@@ -246,34 +221,6 @@ def test_live_joiner_and_asymmetric_M(tmp_path: Path, plan: Plan, view: JointVie
     assert summarize_recording(d)["error"] == live["error"]
 
 
-def test_headless_spawn_does_not_hang(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    out = io.StringIO()
-    t0 = time.monotonic()
-    rec = Recorder(spawn=True, save=tmp_path / "s.rrd", out=out)
-    rec.log_event("missing", 0, "hello", dt_s=1e-3)
-    rec.close()
-    assert time.monotonic() - t0 < 3.0
-    assert rec.spawn_skipped and not rec.spawned
-    assert "no display" in out.getvalue() and "rerun" in out.getvalue()
-    assert RrdReader(tmp_path / "s.rrd").recordings()
-
-
-def test_serve_headless(tmp_path: Path) -> None:
-    """A served web viewer on loopback: the page answers, the recorder stops it on close."""
-    out = io.StringIO()
-    rec = Recorder(serve=True, run_id="served", out=out)
-    assert rec.server is not None and rec.web_url and "?url=rerun%2Bhttp" in rec.web_url
-    assert rec.web_url in out.getvalue()
-    with urllib.request.urlopen(rec.web_url.split("?")[0], timeout=10) as r:
-        assert r.status == 200
-    rec.log_event("missing", 0, "hello", dt_s=1e-3)
-    proc = rec.server.proc
-    rec.close()
-    assert proc.poll() is not None
-
-
 def test_no_sink_is_disabled(plan: Plan, view: JointView) -> None:
     rec = Recorder(out=io.StringIO())
     assert not rec.enabled
@@ -284,19 +231,40 @@ def test_no_sink_is_disabled(plan: Plan, view: JointView) -> None:
 
 
 def test_async_recorder_drops_when_full(tmp_path: Path, view: JointView) -> None:
-    gate = threading.Event()
+    """While the writer is busy, a full queue drops (and counts) instead of blocking the
+    caller; what was queued is written at close, and close ends the thread."""
+    busy, gate = threading.Event(), threading.Event()
+
+    def block() -> None:
+        busy.set()
+        gate.wait()
+
     rec = Recorder(save=tmp_path / "a.rrd", out=io.StringIO())
     arec = AsyncRecorder(rec, maxsize=2)
-    assert arec.submit(gate.wait, 5.0)  # the writer blocks on this one
-    time.sleep(0.05)
+    assert arec.submit(block)
+    # the writer has taken `block` off the queue and waits in it: both places are free
+    assert busy.wait(60.0)
     ok = [arec.log_site_batch(view.master.slice(a, a + BATCH), 1e-3) for a in range(0, 500, 100)]
-    assert ok[:2] == [True, True] and not any(ok[2:])
-    assert arec.dropped == 3
-    t0 = time.monotonic()
+    assert ok == [True, True, False, False, False]
+    assert arec.dropped == 3 and arec.submitted == 3
     gate.set()
     arec.close()
-    assert time.monotonic() - t0 < 5.0 and arec.errors == 0
+    assert not arec.alive and arec.errors == 0
     assert _rows(_chunks(tmp_path / "a.rrd")[ent.site_vector("master", "q")]) == 2 * BATCH
+
+
+def test_async_recorder_counts_errors(tmp_path: Path) -> None:
+    """A failing write is counted and kept, never raised into the caller; later ones go on."""
+    done = threading.Event()
+
+    def fail() -> None:
+        raise RuntimeError("disk full")
+
+    arec = AsyncRecorder(Recorder(out=io.StringIO()))
+    assert arec.submit(fail) and arec.submit(done.set)
+    assert done.wait(60.0)
+    arec.close()
+    assert arec.errors == 1 and isinstance(arec.last_error, RuntimeError)
 
 
 def test_per_process_files_merge(tmp_path: Path, plan: Plan, view: JointView) -> None:
@@ -372,143 +340,19 @@ def test_cli_summarize_and_replay(rrd: Path, plan: Plan, view: JointView, tmp_pa
         (ROOT / "dashboards" / "stability.rbl").is_file()
 
 
-def test_viewer_server_stops(tmp_path: Path) -> None:
-    srv = ViewerServer(log_path=tmp_path / "srv.log")
-    assert srv.grpc_url.startswith("rerun+http://127.0.0.1:")
-    srv.stop()
-    assert srv.proc.poll() is not None
+def test_the_core_never_imports_dashboards() -> None:
+    """The dashboards are handed to the recorder by the command line: no module of the shared
+    package outside ``teleop/cli`` imports them."""
+    import re
 
-
-# ------------------------------------------------------------------------------------------------
-# what a new run takes from a recording: the scenario (`teleop run --from`), the operator's
-# torque (the `replay` operator model)
-
-
-@pytest.fixture(scope="module")
-def operated(tmp_path_factory: pytest.TempPathFactory, plan: Plan) -> tuple[Path, JointView]:
-    """The demo with its operator (a joint-space impedance hand) in the loop, recorded."""
-    from master_site.operators import make_operator
-    from teleop.robot.arm import Robot
-
-    hand = Robot(plan.scenario.s.robot.urdf, time_step_s=plan.dt_s)
-    try:
-        view = run_single(plan, agents={"master": make_operator(plan, hand)}).view
-    finally:
-        hand.close()
-    path = tmp_path_factory.mktemp("op") / "operated.rrd"
-    with Recorder(save=path, run_id="operated", out=io.StringIO()) as rec:
-        _log_run(rec, plan, view)
-    return path, view
-
-
-def test_stored_scenario(operated: tuple[Path, JointView], tmp_path: Path) -> None:
-    from teleop.recording.recorder import scenario_text_of, stored_scenario
-
-    path, _ = operated
-    st = stored_scenario(path)
-    assert st.text == DEMO.read_text() == scenario_text_of(path)
-    assert st.name == "demo" and st.overrides == OVERRIDES and st.path == str(DEMO)
-    f = st.write(tmp_path)
-    assert f == tmp_path / "demo.toml" and f.read_text() == st.text
-    from teleop.scenario import load_scenario
-
-    assert load_scenario(f, st.overrides).s == parse_scenario(
-        DEMO.read_text(), overrides=OVERRIDES).s
-
-
-def test_operator_trace_is_the_recorded_tau_h(operated: tuple[Path, JointView],
-                                              plan: Plan) -> None:
-    from teleop.recording.recorder import operator_trace_of
-
-    path, view = operated
-    t, tau = operator_trace_of(path)
-    assert np.array_equal(tau, view.master["tau_ext"])  # bit for bit
-    assert np.array_equal(t, view.master.tick * plan.dt_s)
-    assert float(np.abs(tau).max()) > 0.05  # the hand did pull
-    _, tau_e = operator_trace_of(path, site="slave")
-    assert np.array_equal(tau_e, view.slave["tau_ext"])
-
-
-def _replay_plan(trace: Path, **more: Any) -> Plan:
-    o = {**OVERRIDES, "operator.model": "replay", "operator.trace": str(trace), **more}
-    return make_plan(parse_scenario(DEMO.read_text(), overrides=o, path=DEMO))
-
-
-def _replay(pl: Plan) -> JointView:
-    from master_site.operators import make_operator
-    from teleop.robot.arm import Robot
-
-    hand = Robot(pl.scenario.s.robot.urdf, time_step_s=pl.dt_s)
-    try:
-        return run_single(pl, agents={"master": make_operator(pl, hand)}).view
-    finally:
-        hand.close()
-
-
-def test_replay_operator_from_a_recording(operated: tuple[Path, JointView]) -> None:
-    """Replayed against the same controller, the recorded input reproduces the run exactly;
-    against another controller the input is the same and the motion is not."""
-    path, view = operated
-    same = _replay(_replay_plan(path))
-    assert np.array_equal(same.master["tau_ext"], view.master["tau_ext"])
-    for f in ("q", "qd", "qh"):
-        assert np.array_equal(same.master[f], view.master[f]), f
-        assert np.array_equal(same.slave[f], view.slave[f]), f
-    other = _replay(_replay_plan(path, **{"controller.type": "didi-direct"}))
-    assert np.array_equal(other.master["tau_ext"], view.master["tau_ext"])
-    assert not np.array_equal(other.slave["q"], view.slave["q"])
-
-
-def test_replay_from_a_recording_errors(operated: tuple[Path, JointView], tmp_path: Path,
-                                        plan: Plan) -> None:
-    from teleop.errors import ConfigError
-    from teleop.recording.recorder import operator_trace_of, stored_scenario
-
-    with pytest.raises(ConfigError, match="no such recording"):
-        operator_trace_of(tmp_path / "missing.rrd")
-    bad = tmp_path / "bad.rrd"
-    bad.write_text("not a recording")
-    with pytest.raises(ConfigError, match="not a Rerun recording"):
-        stored_scenario(bad)
-    bare = tmp_path / "bare.rrd"  # a recording without the operator's torque or a scenario
-    with Recorder(save=bare, run_id="bare", out=io.StringIO()) as rec:
-        rec.log_event("missing", 0, "x", dt_s=1e-3)
-    with pytest.raises(ConfigError, match="tau_ext"):
-        operator_trace_of(bare)
-    with pytest.raises(ConfigError, match="no scenario stored"):
-        stored_scenario(bare)
-    with pytest.raises(ConfigError, match="operator.trace: .*no such recording"):
-        _replay(_replay_plan(tmp_path / "missing.rrd"))
-
-
-def test_viewer_server_hold_stops_on_sigint_or_timeout() -> None:
-    """``hold``: what ``teleop run --serve`` does after the run: serve until Ctrl-C / SIGTERM,
-    then stop the server (none left behind), with the handlers restored."""
-    import os
-    import signal
-
-    srv = ViewerServer()
-    out = io.StringIO()
-    before = signal.getsignal(signal.SIGINT)
-    timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    t0 = time.monotonic()
-    try:
-        assert srv.hold(out=out, timeout_s=20.0) == 0
-    finally:
-        timer.cancel()
-        srv.stop()
-    assert time.monotonic() - t0 < 10.0
-    assert srv.proc.poll() is not None and signal.getsignal(signal.SIGINT) is before
-    assert srv.web_url in out.getvalue() and "Ctrl-C" in out.getvalue()
-    srv = ViewerServer()
-    assert srv.hold(out=io.StringIO(), timeout_s=0.3) == 0 and srv.proc.poll() is not None
-
-
-def test_dashboard_blueprint() -> None:
+    pat = re.compile(r"^\s*(import dashboards|from dashboards\b)", re.M)
+    pkg = ROOT / "teleop"
+    bad = [str(p.relative_to(ROOT)) for p in pkg.rglob("*.py")
+           if "cli" not in p.relative_to(pkg).parts[:1] and pat.search(p.read_text())]
+    assert bad == []
     import rerun.blueprint as rrb
 
-    from teleop.recording.recorder import dashboard_blueprint
+    import dashboards
 
-    assert isinstance(dashboard_blueprint(), rrb.Blueprint)
-    assert isinstance(dashboard_blueprint("stability"), rrb.Blueprint)
+    assert isinstance(dashboards.blueprint(), rrb.Blueprint)
+    assert isinstance(dashboards.blueprint("stability"), rrb.Blueprint)

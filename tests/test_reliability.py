@@ -199,7 +199,7 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path):
     assert rc == 130
     assert took < 8.0
     wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
-    from teleop.recording.recorder import read_recording
+    from teleop.recording.reader import read_recording
 
     data = read_recording(rrd)
     assert data.scenario_text and "planar2" in data.scenario_text

@@ -36,6 +36,7 @@ from typing import Any
 import pytest
 from rerun.chunk import RrdReader
 
+from teleop.net.roles import direction_in
 from teleop.recording import entities as ent
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,7 +175,7 @@ def test_live_run_draws_error_bands_in_a_browser(tmp_path: Path, spawned: list[T
     import rerun as rr
 
     import dashboards
-    from teleop.recording.recorder import ViewerServer
+    from teleop.recording.viewer import ViewerServer
 
     srv = ViewerServer(log_path=tmp_path / "server.log")
     bp: Any = None
@@ -284,12 +285,8 @@ def test_headless_spawn_does_not_hang(tmp_path: Path, spawned: list[Teleop]) -> 
 
 
 def test_saved_recording_of_a_real_run(tmp_path: Path, spawned: list[Teleop]) -> None:
-    from teleop.recording.recorder import (
-        operator_trace_of,
-        read_recording,
-        scenario_text_of,
-        summarize_recording,
-    )
+    from teleop.recording.reader import read_recording, summarize_recording
+    from teleop.recording.stored import operator_trace_of, scenario_text_of
 
     rrd = tmp_path / "run.rrd"
     run = _teleop(spawned, tmp_path, "run", str(DEMO), "--duration", "2", "--quiet",
@@ -313,7 +310,7 @@ def test_saved_recording_of_a_real_run(tmp_path: Path, spawned: list[Teleop]) ->
         for f in ent.SITE_VECTORS:
             assert rows.get(ent.site_vector(site, f)) == n, (site, f)
         assert rows.get(ent.site_flags(site)) == n
-        assert rows.get(ent.delay_age(ent.direction_into(site))) == n
+        assert rows.get(ent.delay_age(direction_in(site))) == n
         assert rows.get(ent.world_joint(site, "joint1"), 0) >= n // 20
     for p in (ent.ERROR_NORM, ent.ERROR_ENVELOPE, ent.STABILITY_V, ent.STABILITY_V_BOUND):
         assert rows.get(p) == n, p
@@ -364,7 +361,7 @@ def test_rerun_from_a_recording_and_replay_its_operator(tmp_path: Path,
     assert out["orig"]["ticks"] == out["from"]["ticks"] == out["replay"]["ticks"] == 1500
     assert out["from"]["trajectory_digest"] == out["orig"]["trajectory_digest"]
     assert out["replay"]["trajectory_digest"] == out["orig"]["trajectory_digest"]
-    from teleop.recording.recorder import stored_scenario
+    from teleop.recording.stored import stored_scenario
 
     again = stored_scenario(tmp_path / "again.rrd")
     assert again.text == text and again.name == "demo"

@@ -80,7 +80,7 @@ def _check_recording(path: Path) -> None:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    from teleop.recording.recorder import free_port, has_display, rerun_cli_path
+    from teleop.recording.viewer import free_port, has_display, rerun_cli_path
 
     rrd = Path(a.recording)
     _check_recording(rrd)
@@ -136,7 +136,7 @@ def _web_url(grpc_port: int, web_port: int) -> str:
 
 
 def cmd_summarize(a: argparse.Namespace) -> int:
-    from teleop.recording.recorder import read_recording, summarize_recording
+    from teleop.recording.reader import read_recording, summarize_recording
 
     rrd = Path(a.recording)
     _check_recording(rrd)

@@ -112,7 +112,7 @@ def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:
         return
     if a.scenario is not None:
         raise ConfigError("teleop run: give a scenario file or --from RUN.rrd, not both")
-    from teleop.recording.recorder import stored_scenario
+    from teleop.recording.stored import stored_scenario
 
     st = stored_scenario(src)
     a.scenario = str(st.write(work))
@@ -146,11 +146,12 @@ def make_recorder(a: argparse.Namespace, plan: Any, run_id: str, role: str) -> A
     """A Recorder for the sinks asked for, or None (no recording: nothing is imported)."""
     if not (a.save or a.viewer or a.spawn or a.serve):
         return None
-    from teleop.recording.recorder import Recorder, dashboard_blueprint
+    import dashboards
+    from teleop.recording.writer import Recorder
 
     rec = Recorder(run_id=run_id, recording_id=a.recording_id or run_id, role=role,
                    save=a.save, viewer=a.viewer, spawn=a.spawn,
-                   serve=a.serve if a.serve else False, blueprint=dashboard_blueprint())
+                   serve=a.serve if a.serve else False, blueprint=dashboards.blueprint())
     rec.log_metadata(plan, overrides=overrides_of(a))
     rec.log_world(plan)
     return rec

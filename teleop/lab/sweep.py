@@ -734,7 +734,7 @@ def analyse(rrd: Path, claim_toml: Path | None,
     """Metrics at full rate and a down-sampled series from a cell's recording."""
     from teleop.observe.summary import bound_series, lyapunov_series
     from teleop.plan import make_plan
-    from teleop.recording.recorder import read_recording
+    from teleop.recording.reader import read_recording
     from teleop.scenario import load_scenario
 
     data = read_recording(rrd)

@@ -6,15 +6,15 @@ from __future__ import annotations
 import os
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from teleop.net import link, wire
-from teleop.observe.summary import summarize
+from teleop.net.roles import DIRECTIONS, SITES
+from teleop.observe.joiner import LiveJoiner
+from teleop.observe.summary import build_summary
 from teleop.observe.telemetry import JointView, SiteTrace, decode_tele
 from teleop.plan import Plan
-
-DIRS = ("master_to_slave", "slave_to_master")
 
 
 class Collector:
@@ -28,11 +28,7 @@ class Collector:
         # the observer records (never a control loop): site batches, the joint view as both
         # sites' ticks arrive, and the middleman's per-message records
         self.rec = recorder
-        self.joiner: Any = None
-        if recorder is not None:
-            from teleop.recording.recorder import LiveJoiner
-
-            self.joiner = LiveJoiner(plan.dt_s)
+        self.joiner = LiveJoiner(plan.dt_s)  # used only with a recorder
         keys = link.Keys(run_id)
         self.role = f"observer-{name}"
         self.pub_hello = link.Publisher(session, keys.hello(self.role),
@@ -42,12 +38,12 @@ class Collector:
         self._hello = wire.encode_hello(run=run_id, token=token, role=self.role,
                                         pid=os.getpid(), host=socket.gethostname())
         self.tele = {s: link.Mailbox(session, keys.tele(s), maxlen=None)
-                     for s in ("master", "slave")}
-        self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRS}
+                     for s in SITES}
+        self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRECTIONS}
         self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
         self.finals: dict[str, dict[str, Any]] = {}
         self.netstats: dict[str, dict[str, Any]] = {}
-        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRS}
+        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRECTIONS}
         self.last_tick = {"master": -1, "slave": -1}
 
     def poll(self) -> None:
@@ -110,7 +106,7 @@ class Collector:
     def summary(self, *, wall_time_s: float) -> dict[str, Any]:
         self.poll()
         view = self.view()
-        return build_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
+        return live_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
 
     def close(self) -> None:
         for box in (*self.tele.values(), *self.net.values(), self.startbox):
@@ -118,8 +114,8 @@ class Collector:
         self.pub_hello.close()
 
 
-def _network(direction: str, sender_final: dict[str, Any], receiver_final: dict[str, Any],
-             stats: dict[str, Any] | None) -> dict[str, Any]:
+def _network(direction: str, sender_final: Mapping[str, Any], receiver_final: Mapping[str, Any],
+             stats: Mapping[str, Any] | None) -> dict[str, Any]:
     st = stats or {}
     rej: dict[str, int] = {}
     for src in (st.get("rejected") or {}, receiver_final.get("rejected") or {}):
@@ -138,33 +134,44 @@ def _network(direction: str, sender_final: dict[str, Any], receiver_final: dict[
     }
 
 
-def build_summary(plan: Plan, view: JointView, finals: dict[str, dict[str, Any]],
-                  netstats: dict[str, dict[str, Any]], wall_time_s: float,
-                  sites: Sequence[str] = ("master", "slave")) -> dict[str, Any]:
+def network_of(finals: Mapping[str, Mapping[str, Any]],
+               netstats: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The summary's network section: what each site sent (its final report), what the
+    middleman did with it, and what the receiver rejected."""
     fm, fs = finals.get("master", {}), finals.get("slave", {})
-    network = {
+    return {
         "master_to_slave": _network("master_to_slave", fm, fs, netstats.get("master_to_slave")),
         "slave_to_master": _network("slave_to_master", fs, fm, netstats.get("slave_to_master")),
     }
-    sim_s = len(view.t) * plan.dt_s
+
+
+#: what the summary's timing section takes from a site's final report
+TIMING_KEYS = ("period_p50_s", "period_p99_s", "period_p999_s", "deadline_miss_fraction",
+               "overruns", "wall_time_s", "lockstep_wait_s", "ticks", "t0_monotonic_ns",
+               "clock_offset_ns", "clock_offset_uncertainty_ns")
+
+
+def timing_of(finals: Mapping[str, Mapping[str, Any]], sim_s: float, wall_time_s: float,
+              sites: Sequence[str] = SITES) -> dict[str, Any]:
+    """The summary's timing section: the launcher's wall time and each site's own report."""
     timing: dict[str, Any] = {
         "wall_time_s": wall_time_s,
         "realtime_factor": sim_s / wall_time_s if wall_time_s > 0 else None,
     }
     for s in sites:
         f = finals.get(s, {})
-        timing[s] = {k: f.get(k) for k in ("period_p50_s", "period_p99_s", "period_p999_s",
-                                            "deadline_miss_fraction", "overruns",
-                                            "wall_time_s", "lockstep_wait_s", "ticks",
-                                            "t0_monotonic_ns", "clock_offset_ns",
-                                            "clock_offset_uncertainty_ns")}
-    out = summarize(view, plan, network=network, timing=timing)
-    out["safe_hold"] = {s: {"ticks": finals.get(s, {}).get("hold_ticks", 0),
-                            "events": finals.get(s, {}).get("hold_events", [])} for s in sites}
-    # the sites ran every tick; the telemetry can still have gaps (a peer frozen past the
-    # lease is disconnected, and what it published meanwhile is gone): say so, by how much
-    out["sites_complete"] = bool(fm.get("complete")) and bool(fs.get("complete"))
-    n_expected = plan.scenario.s.run.n_ticks
-    out["telemetry_missing_ticks"] = max(0, n_expected - len(view.t)) + view.missing_ticks
-    out["complete"] = out["sites_complete"] and out["telemetry_missing_ticks"] == 0
-    return out
+        timing[s] = {k: f.get(k) for k in TIMING_KEYS}
+    return timing
+
+
+def live_summary(plan: Plan, view: JointView, finals: Mapping[str, Mapping[str, Any]],
+                 netstats: Mapping[str, Mapping[str, Any]], wall_time_s: float,
+                 sites: Sequence[str] = SITES) -> dict[str, Any]:
+    """The summary of a run from the sites' final reports and the middleman's stats."""
+    safe_hold = {s: {"ticks": finals.get(s, {}).get("hold_ticks", 0),
+                     "events": finals.get(s, {}).get("hold_events", [])} for s in sites}
+    sites_complete = bool(finals.get("master", {}).get("complete")) and \
+        bool(finals.get("slave", {}).get("complete"))
+    return build_summary(plan, view, network=network_of(finals, netstats),
+                         timing=timing_of(finals, len(view.t) * plan.dt_s, wall_time_s, sites),
+                         safe_hold=safe_hold, sites_complete=sites_complete)

@@ -1,13 +1,17 @@
 """The run summary: errors, theoretical bounds, violations, delay, network, timing, digest.
 
 Computed from the joint view (master and slave telemetry joined by tick) and the plan alone, so
-the live summary of ``teleop run`` and one recomputed from a recording agree.
+the live summary of ``teleop run`` and one recomputed from a recording agree. ``build_summary``
+is the one assembly of a run's summary: the launcher feeds it what the sites and the middleman
+reported (``teleop.observe.collect``), ``teleop summarize RUN.rrd`` what the recording kept
+(``teleop.recording.reader``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -40,7 +44,7 @@ def bound_series(view: JointView, plan: Plan) -> dict[str, Arr]:
     if cert.theorem == "none":
         inf = np.full(len(t), math.inf)
         return {"V_bound": inf, "envelope": inf}
-    V_bound = np.exp(-cert.kappa * t) * cert.V0 + cert.tau2 / (4 * cert.kappa * cert.omega)
+    V_bound = cert.V_bound_series(t)
     return {"V_bound": V_bound, "envelope": np.sqrt(cert.envelope_factor * V_bound)}
 
 
@@ -148,3 +152,27 @@ def _age_over(recv: Any, plan: Plan, sender: str) -> Arr:
     """Ticks where the held sample's age reaches past dbar before the next tick."""
     dbar = plan.dbar["master" if sender == "master" else "slave"]
     return np.asarray(recv["age_s"] + plan.dt_s > dbar * (1 + 1e-9) + 1e-12)
+
+
+def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
+                  timing: Mapping[str, Any], safe_hold: Mapping[str, Any] | None,
+                  sites_complete: bool | None, missing_fields: Mapping[str, Any] | None = None,
+                  clock: str | None = None, seed: int | None = None) -> dict[str, Any]:
+    """A run's summary: ``summarize`` and how complete the run and its telemetry are.
+
+    ``sites_complete``: the sites' own word that they ran every tick (None where nobody kept
+    it: a recording without the live summary). ``missing_fields``: per site, the fields whose
+    samples are missing among the ticks it has (a partial recording).
+    """
+    out = summarize(view, plan, network=dict(network), timing=dict(timing), clock=clock,
+                    seed=seed)
+    if safe_hold is not None:
+        out["safe_hold"] = dict(safe_hold)
+    # the sites ran every tick; the telemetry can still have gaps (a peer frozen past the
+    # lease is disconnected, and what it published meanwhile is gone): say so, by how much
+    out["sites_complete"] = sites_complete
+    n_expected = plan.scenario.s.run.n_ticks
+    out["telemetry_missing_ticks"] = max(0, n_expected - len(view.t)) + view.missing_ticks
+    out["complete"] = sites_complete is not False and out["telemetry_missing_ticks"] == 0 \
+        and not any(missing_fields.values() if missing_fields else ())
+    return out

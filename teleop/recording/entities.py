@@ -29,12 +29,11 @@ what one scalar costs, and the legend carries the joint names.
 
 from __future__ import annotations
 
-from typing import Final, Literal
+from typing import Final
 
-Site = Literal["master", "slave"]
-Direction = Literal["master_to_slave", "slave_to_master"]
-SITES: Final[tuple[Site, Site]] = ("master", "slave")
-DIRECTIONS: Final[tuple[Direction, Direction]] = ("master_to_slave", "slave_to_master")
+# the sites and directions are the network's vocabulary, re-exported for the dashboards
+from teleop.net.roles import DIRECTIONS as DIRECTIONS
+from teleop.net.roles import SITES as SITES
 
 APPLICATION_ID: Final = "teleop"
 
@@ -73,17 +72,10 @@ def site_flags(site: str) -> str:
     return f"/{site}/flags"
 
 
-def site_root(site: str) -> str:
-    return f"/{site}"
-
-
 # -- raw data (not plotted) --------------------------------------------------------------------
 def data(site: str, field: str) -> str:
     """``/data/master/M`` (n*n per tick, row-major), ``/data/slave/V2``."""
     return f"/data/{site}/{field}"
-
-
-DATA_ROOT: Final = "/data"
 
 # -- tracking error ----------------------------------------------------------------------------
 ERROR_ROOT: Final = "/error"
@@ -94,7 +86,6 @@ BAND_S_I: Final = "/error/S_I"  # [0, r_I] corrected (THEORY.md errata)
 BAND_S_A: Final = "/error/S_A"  # [0, r_A] corrected
 BAND_S_I_PAPER: Final = "/error/paper/S_I"  # [0, r_I] with the paper's constants as printed
 BAND_S_A_PAPER: Final = "/error/paper/S_A"
-ERROR_PAPER_ROOT: Final = "/error/paper"
 
 
 def error_robot_proxy(site: str) -> str:
@@ -103,7 +94,6 @@ def error_robot_proxy(site: str) -> str:
 
 
 # -- stability ---------------------------------------------------------------------------------
-STABILITY_ROOT: Final = "/stability"
 STABILITY_V: Final = "/stability/V"
 STABILITY_V_BOUND: Final = "/stability/V_bound"
 
@@ -136,18 +126,7 @@ def delay_dbar(direction: str) -> str:
     return f"/delay/dbar/{direction}"
 
 
-def direction_into(site: str) -> Direction:
-    """The direction whose samples ``site`` receives."""
-    return "slave_to_master" if site == "master" else "master_to_slave"
-
-
-def direction_from(site: str) -> Direction:
-    return "master_to_slave" if site == "master" else "slave_to_master"
-
-
 # -- network (the middleman's records) ---------------------------------------------------------
-NET_ROOT: Final = "/net"
-
 
 def net_added_delay(direction: str) -> str:
     """Scheduled added delay of each delivered message (first copy), on its send tick."""
@@ -169,17 +148,11 @@ def net_histogram(direction: str) -> str:
     return f"/net/{direction}/delay_histogram"
 
 
-def net_root(direction: str) -> str:
-    return f"/net/{direction}"
-
-
 NET_COUNT_FIELDS: Final = ("received", "lost", "duplicated", "reordered", "rejected")
 NET_HIST_BIN_S: Final = 0.001
 
+
 # -- timing ------------------------------------------------------------------------------------
-TIMING_ROOT: Final = "/timing"
-
-
 def timing_period(site: str) -> str:
     """Measured tick period (wall mode; 0 in lockstep)."""
     return f"/timing/{site}/period"
@@ -192,14 +165,12 @@ def timing_nominal(site: str) -> str:
 
 # -- events ------------------------------------------------------------------------------------
 EVENTS_ROOT: Final = "/events"
-#: one TextLog entity per kind; an entry marks where a violation starts (rising edge)
-EVENT_KINDS: Final = (
-    "saturated", "speed_over", "joint_limit", "overrun", "age_over_dbar", "tau_over_bound",
-    "envelope", "outside_S_I", "V_over_bound", "missing",
-)
 
 
 def event(kind: str) -> str:
+    """One TextLog entity per kind (saturated, speed_over, joint_limit, overrun, age_over_dbar,
+    tau_over_bound, envelope, outside_S_I, V_over_bound, missing); an entry marks where a
+    violation starts (rising edge)."""
     return f"/events/{kind}"
 
 

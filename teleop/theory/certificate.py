@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from teleop.net.roles import SITES, Site, other
 from teleop.theory.constants import RobotConstants
@@ -125,6 +126,16 @@ class Certificate:
         if self.kappa <= 0 or self.omega <= 0:
             return math.inf
         return math.exp(-self.kappa * t) * self.V0 + self.tau2 / (4 * self.kappa * self.omega)
+
+    def V_bound_series(self, t: npt.ArrayLike, kappa: float | None = None) -> Vec:
+        """Eq. 61 at every time of ``t``: e^{-kappa t} V0 + tau2 / (4 kappa omega), with this
+        certificate's kappa or the one given (``kappa_paper``: the bound with the printed
+        constants). The formula for any kappa: where ``V_bound`` says inf (kappa or omega not
+        positive) it is the caller's to decide what a bound that proves nothing means."""
+        k = self.kappa if kappa is None else kappa
+        tt = np.asarray(t, np.float64)
+        V: Vec = np.exp(-k * tt) * self.V0 + self.tau2 / (4 * k * self.omega)
+        return V
 
     @property
     def envelope_factor(self) -> float:

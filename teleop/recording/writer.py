@@ -1,0 +1,395 @@
+"""The logging side of a run's recording: ``Recorder`` and, off the control loop,
+``AsyncRecorder``.
+
+Every process of a run (master, slave, middleman, launcher) may open its own ``Recorder`` with
+the run's ``recording_id``: the viewer merges them into one recording, and
+``teleop.recording.viewer.merge_recordings`` makes one file of the per-process files. A recorder
+owns its own ``rr.RecordingStream`` (never the global one). Logging takes whole batches (a
+flushed telemetry batch, a joined view, one ``netrec`` batch) and uses ``send_columns``;
+``AsyncRecorder`` moves that work to a thread behind a bounded queue that drops (and counts)
+rather than block a control loop.
+
+Lossless: Rerun's ``Scalars`` are float64 and the ``sim_time`` timeline is integer nanoseconds
+(``tick * dt_ns``, exact); every SiteTrace column is stored exactly once
+(``teleop.recording.entities`` names where), so ``teleop.recording.reader`` gives back the same
+float64 columns and the same trajectory digest.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import socket
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from teleop import __version__
+from teleop.observe.telemetry import Arr, JointView, SiteTrace
+from teleop.recording import entities as ent
+from teleop.recording.columns import Columns, concat, json_default, ns
+from teleop.recording.network import NetLog
+from teleop.recording.series import log_joint, log_site
+from teleop.recording.viewer import SPAWN_PORT, ViewerServer, has_display, reachable
+from teleop.recording.world import WORLD_RATE_HZ, World
+
+#: ticks gathered before one send_columns per entity: each call costs ~0.2-0.4 ms and each chunk
+#: carries its schema (~1.5 KB), so 100-tick batches would cost ~10x more per tick
+COALESCE_TICKS = 1000
+MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
+
+
+def _text(obj: Any) -> rr.TextDocument:
+    return rr.TextDocument(obj if isinstance(obj, str) else json.dumps(
+        obj, indent=1, default=json_default), media_type="text/plain")
+
+
+class Recorder:
+    """One process's view of a run's recording.
+
+    Sinks (any combination): ``save`` a file, ``viewer`` a running viewer's gRPC URL, ``spawn`` a
+    native viewer (only where a display exists; otherwise a message and nothing else), ``serve``
+    a web viewer on loopback (True) or on the given bind address (its URL is printed and in
+    ``web_url``). With no sink the recorder is disabled and every method is a no-op.
+    ``blueprint``: an ``rrb.Blueprint`` (the command line takes it from the ``dashboards``
+    package) or the path of an ``.rbl`` file, sent as the default.
+    """
+
+    def __init__(self, *, run_id: str | None = None, recording_id: str | None = None,
+                 role: str = "main", save: str | Path | None = None, viewer: str | None = None,
+                 spawn: bool = False, serve: bool | str = False, blueprint: Any = None,
+                 world_rate_hz: float = WORLD_RATE_HZ, write_footer: bool = True,
+                 coalesce_ticks: int = COALESCE_TICKS, max_latency_s: float = MAX_LATENCY_S,
+                 out: Any = None) -> None:
+        self.run_id = run_id or f"r{int(time.time())}-{uuid.uuid4().hex[:6]}"
+        self.recording_id = recording_id or self.run_id
+        self.role = role
+        self.world_rate_hz = world_rate_hz
+        self.coalesce_ticks = max(1, int(coalesce_ticks))
+        self.max_latency_s = max_latency_s
+        self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
+        self._pending_joint: list[tuple[JointView, Any]] = []
+        self._since: dict[str, float] = {}
+        self._out = out if out is not None else sys.stderr
+        self.server: ViewerServer | None = None
+        self.spawned = False
+        self.spawn_skipped = False
+        self.save_path = Path(save) if save is not None else None
+        self.plan: Any = None
+        self.dt_s: float | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+
+        sinks = self._sinks(viewer=viewer, spawn=spawn, serve=serve, write_footer=write_footer)
+        self.enabled = bool(sinks)
+        # only when enabled (a disabled stream warns on every call)
+        self.rec: rr.RecordingStream
+        self._cols: Columns
+        self._world: World
+        self._net: NetLog
+        if not self.enabled:
+            return
+        self.rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
+        self._cols = Columns(self.rec)
+        self._world = World(self._cols, world_rate_hz, self._say)
+        self._net = NetLog(self._cols)
+        bp = None if blueprint is None or isinstance(blueprint, str | Path) else blueprint
+        self.rec.set_sinks(*sinks, default_blueprint=bp)
+        if isinstance(blueprint, str | Path):
+            self.rec.log_file_from_path(Path(blueprint))
+        self.rec.send_recording_name(self.run_id)
+
+    def _sinks(self, *, viewer: str | None, spawn: bool, serve: bool | str,
+               write_footer: bool) -> list[Any]:
+        sinks: list[Any] = []
+        if self.save_path is not None:
+            self.save_path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.save_path), write_footer=write_footer))
+        if viewer:
+            # a GrpcSink to nobody blocks set_sinks ~5 s and close ~6 s: probe first
+            if reachable(viewer):
+                sinks.append(rr.GrpcSink(viewer))
+            else:
+                self._say(f"rerun: no viewer listening at {viewer}; not streaming to it")
+        if spawn:
+            if has_display():
+                # the default port: a viewer already there (another process of the run) is
+                # reused instead of a second one started
+                rr.spawn(port=SPAWN_PORT, connect=False, hide_welcome_screen=True)
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
+                self.spawned = True
+            else:
+                self.spawn_skipped = True
+                hint = f"rerun {self.save_path}" if self.save_path else "rerun RUN.rrd"
+                where = f" open {self.save_path} later with `{hint}`" \
+                    if self.save_path else " use serve=True (web viewer) or save=PATH.rrd"
+                self._say(f"rerun: no display (DISPLAY/WAYLAND_DISPLAY unset): not starting a "
+                          f"viewer;{where}")
+        if serve:
+            bind = serve if isinstance(serve, str) else "127.0.0.1"
+            self.server = ViewerServer(bind=bind)
+            sinks.append(rr.GrpcSink(self.server.grpc_url))
+            self._say(f"rerun: web viewer at {self.server.web_url}")
+        return sinks
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    @property
+    def web_url(self) -> str | None:
+        return self.server.web_url if self.server else None
+
+    @property
+    def grpc_url(self) -> str | None:
+        return self.server.grpc_url if self.server else None
+
+    def _say(self, msg: str) -> None:
+        print(msg, file=self._out, flush=True)
+
+    def flush(self, timeout_s: float = 10.0) -> None:
+        """Send every held batch and wait for the sinks."""
+        if not self.enabled:
+            return
+        with self._lock:
+            for site in list(self._pending_site):
+                self._flush_site(site)
+            self._flush_joint()
+        self.rec.flush(timeout_sec=timeout_s)
+
+    def close(self, *, keep_serving: bool = False) -> None:
+        """Flush and close the sinks (the file gets its footer). A served viewer is stopped
+        unless ``keep_serving`` (then ``self.server`` is the caller's to stop)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.enabled:
+            with contextlib.suppress(Exception):
+                self.flush()
+            self.rec.disconnect()
+        if self.server is not None and not keep_serving:
+            self.server.stop()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _dt(self, dt_s: float | None, what: str) -> float:
+        dt = float(dt_s if dt_s is not None else (self.dt_s or 0.0))
+        if dt <= 0:
+            raise ValueError(f"{what}: dt_s unknown (pass it or call log_metadata)")
+        return dt
+
+    # -- metadata ---------------------------------------------------------------------------
+
+    def log_event(self, kind: str, tick: int, text: str, *, level: str = "WARN",
+                  dt_s: float | None = None) -> None:
+        """One event at one tick (e.g. the launcher: a peer lost)."""
+        if not self.enabled:
+            return
+        dt = dt_s or self.dt_s or 1.0
+        self._cols.events(kind, np.array([tick], np.int64), dt, [text], level)
+
+    def log_metadata(self, plan: Any, *, overrides: Mapping[str, Any] | None = None,
+                     extra: Mapping[str, Any] | None = None) -> None:
+        """Static: how the recording was made (scenario text, overrides, certificate, version,
+        run id) and this process. Remembers the plan for bounds and events."""
+        self.plan = plan
+        self.dt_s = float(plan.dt_s)
+        if not self.enabled:
+            return
+        ls = plan.scenario
+        sc = ls.s
+        run = {
+            "teleop_version": __version__, "rerun_sdk_version": rr.__version__,
+            "run_id": self.run_id, "recording_id": self.recording_id,
+            "scenario_name": ls.name, "scenario_path": str(ls.path) if ls.path else None,
+            "overrides": dict(overrides or {}), "dt_s": float(plan.dt_s),
+            "dt_ns": ns(float(plan.dt_s)),
+            "n_ticks": int(sc.run.n_ticks), "n": int(plan.n), "robot": plan.robot.name,
+            "urdf_path": str(plan.robot.urdf_path), "controller": plan.gains.type,
+            "clock": sc.run.clock, "seed": sc.run.seed,
+            "dbar": {"master_to_slave": plan.dbar["master"],
+                     "slave_to_master": plan.dbar["slave"]},
+            "tau_h_max": sc.operator.tau_max_nm, "tau_e_max": sc.environment.tau_max_nm,
+        }
+        run.update(extra or {})
+        self.rec.log(ent.META_SCENARIO, _text(ls.text), static=True)
+        self.rec.log(ent.META_SCENARIO_EFFECTIVE, _text(sc.model_dump()), static=True)
+        self.rec.log(ent.META_CERTIFICATE, _text(plan.cert.to_dict()), static=True)
+        self.rec.log(ent.META_RUN, _text(run), static=True)
+        self.log_process()
+        self.rec.send_property("teleop", rr.AnyValues(
+            version=__version__, run_id=self.run_id, scenario=ls.name,
+            controller=plan.gains.type))
+
+    def log_process(self, **info: Any) -> None:
+        if not self.enabled:
+            return
+        d = {"role": self.role, "pid": os.getpid(), "host": socket.gethostname(),
+             "started_unix_s": time.time(), **info}
+        # one line, unlike the other documents (what a reader of an old file also finds)
+        self.rec.log(ent.meta_process(self.role), rr.TextDocument(
+            json.dumps(d, default=json_default), media_type="text/plain"), static=True)
+
+    def log_summary(self, summary: Mapping[str, Any]) -> None:
+        """The live summary (with network and timing, which the telemetry does not carry)."""
+        if self.enabled:
+            self.rec.log(ent.META_SUMMARY, _text(dict(summary)), static=True)
+
+    def log_world(self, plan: Any, sites: Iterable[str] = ent.SITES) -> None:
+        """Both robots and the slave's wall in 3D (``teleop.recording.world``); joint poses
+        follow in ``log_site_batch`` at ``world_rate_hz``."""
+        if not self.enabled:
+            return
+        self.plan = self.plan or plan
+        self._world.log_static(plan, sites)
+
+    # -- telemetry, held until coalesce_ticks or max_latency_s ------------------------------
+
+    def log_site_batch(self, trace: SiteTrace, dt_s: float | None = None, *,
+                       wall_time_s: Arr | None = None) -> None:
+        """One flushed telemetry batch of one site: every column, once, on sim_time/tick
+        (wall_time where given: epoch seconds per tick). With a plan (``log_metadata``), also
+        the bounds at the batch edges and violation events. Batches are held until
+        ``coalesce_ticks`` ticks or ``max_latency_s`` have gathered (``flush`` sends them)."""
+        if not self.enabled or len(trace) == 0:
+            return
+        dt = self._dt(dt_s, "log_site_batch")
+        with self._lock:
+            site = trace.site
+            held = self._pending_site.setdefault(site, [])
+            if not held:
+                self._since[site] = time.monotonic()
+            held.append((trace, None if wall_time_s is None else np.asarray(wall_time_s), dt))
+            if self._due(site, sum(len(t) for t, _, _ in held)):
+                self._flush_site(site)
+
+    def log_joint(self, view: JointView, plan: Any = None) -> None:
+        """What needs both sites, on the ticks both have (``series.log_joint``). Any tick range
+        (a live launcher logs each newly joined range); held like site batches."""
+        plan = plan or self.plan
+        if not self.enabled or plan is None or len(view.t) == 0:
+            return
+        with self._lock:
+            if not self._pending_joint:
+                self._since["joint"] = time.monotonic()
+            self._pending_joint.append((view, plan))
+            if self._due("joint", sum(len(v.t) for v, _ in self._pending_joint)):
+                self._flush_joint()
+
+    def log_net_records(self, direction: str, records: Any, dt_s: float | None = None) -> None:
+        """One ``wire.NetRecords`` batch (``teleop.recording.network``), sent at once."""
+        if not self.enabled:
+            return
+        dt = self._dt(dt_s, "log_net_records")
+        with self._lock:
+            self._net.log(direction, records, dt)
+
+    def _due(self, key: str, ticks: int) -> bool:
+        return ticks >= self.coalesce_ticks or \
+            time.monotonic() - self._since[key] >= self.max_latency_s
+
+    def _flush_site(self, site: str) -> None:
+        held = self._pending_site.pop(site, [])
+        if not held:
+            return
+        trace, wall = concat([t for t, _, _ in held], [w for _, w, _ in held])
+        dt = held[0][2]
+        log_site(self._cols, trace, dt, wall, self.plan)
+        self._world.log_poses(trace, dt, wall)
+
+    def _flush_joint(self) -> None:
+        held, self._pending_joint = self._pending_joint, []
+        if not held:
+            return
+        m, _ = concat([v.master for v, _ in held], [None] * len(held))
+        s, _ = concat([v.slave for v, _ in held], [None] * len(held))
+        view = JointView(m, s, held[0][0].dt_s, sum(v.missing_ticks for v, _ in held))
+        log_joint(self._cols, view, held[-1][1])
+
+
+class AsyncRecorder:
+    """A writer thread in front of a ``Recorder``: ``submit`` never blocks; when the bounded
+    queue is full the batch is dropped and counted (``dropped``). Errors in the writer are
+    counted (``errors``, ``last_error``), never raised into the caller."""
+
+    def __init__(self, recorder: Recorder, *, maxsize: int = 64) -> None:
+        self.recorder = recorder
+        self._q: queue.Queue[tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]] | None] \
+            = queue.Queue(maxsize=maxsize)
+        self.submitted = 0
+        self.dropped = 0
+        self.errors = 0
+        self.last_error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="teleop-recorder", daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> bool:
+        try:
+            self._q.put_nowait((fn, args, kwargs))
+        except queue.Full:
+            self.dropped += 1
+            return False
+        self.submitted += 1
+        return True
+
+    def log_site_batch(self, trace: SiteTrace, dt_s: float | None = None, *,
+                       wall_time_s: Arr | None = None) -> bool:
+        return self.submit(self.recorder.log_site_batch, trace, dt_s, wall_time_s=wall_time_s)
+
+    def log_joint(self, view: JointView, plan: Any = None) -> bool:
+        return self.submit(self.recorder.log_joint, view, plan)
+
+    def log_net_records(self, direction: str, records: Any, dt_s: float | None = None) -> bool:
+        return self.submit(self.recorder.log_net_records, direction, records, dt_s)
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            try:
+                if item is None:
+                    return
+                fn, args, kwargs = item
+                try:
+                    fn(*args, **kwargs)
+                except Exception as e:  # the recording is best effort; the run goes on
+                    self.errors += 1
+                    self.last_error = e
+            finally:
+                self._q.task_done()
+
+    @property
+    def alive(self) -> bool:
+        """The writer thread still runs (``close`` ends it)."""
+        return self._thread.is_alive()
+
+    def close(self, *, timeout_s: float = 10.0, close_recorder: bool = True,
+              keep_serving: bool = False) -> None:
+        """Write what is queued (up to ``timeout_s``), stop the thread, close the recorder."""
+        deadline = time.monotonic() + timeout_s
+        while self._thread.is_alive():
+            try:
+                self._q.put(None, timeout=0.1)
+                break
+            except queue.Full:
+                if time.monotonic() > deadline:
+                    break
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        if close_recorder:
+            self.recorder.close(keep_serving=keep_serving)
+
+    def __enter__(self) -> AsyncRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
