@@ -48,6 +48,7 @@ pytestmark = pytest.mark.slow
 
 RUN_TIMEOUT_S = 180.0
 URL_RE = re.compile(r"web viewer at (http://\S+)")
+HOLD_RE = re.compile(r"web viewer stays at ")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -236,8 +237,9 @@ def test_serve_prints_the_url_early(tmp_path: Path, spawned: list[Teleop]) -> No
             assert time.monotonic() < deadline, "the run did not finish"
             time.sleep(0.2)
         assert json.loads((tmp_path / "summary.json").read_text())["complete"]
-        time.sleep(1.0)
-        held = run.proc.poll() is None  # still serving after the run
+        # once the run is over the launcher either says it keeps serving (and then its
+        # handlers are in place: ViewerServer.hold) or exits
+        held = run.wait_for(HOLD_RE, 60.0) is not None and run.proc.poll() is None
         if held:
             with urllib.request.urlopen(url.split("?")[0], timeout=10) as r:
                 assert r.status == 200

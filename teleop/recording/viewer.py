@@ -103,7 +103,9 @@ class ViewerServer:
         self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out,
                                      stderr=subprocess.STDOUT, start_new_session=True)
         try:
+            # both: loggers connect to the gRPC port, and the URL we print is the page's
             wait_port(host, self.grpc_port, SERVER_START_TIMEOUT_S, self.proc)
+            wait_port(host, self.web_port, SERVER_START_TIMEOUT_S, self.proc)
         except BaseException:
             self.stop()
             raise
