@@ -38,16 +38,6 @@ def _fit_rate(t: np.ndarray, y: np.ndarray, floor_rel: float) -> float | None:
     return _fin(-slope)
 
 
-def _V_bound_series(kappa: float, cert: Certificate, t: np.ndarray) -> np.ndarray:
-    """Eq. 61 at every t: e^{-kappa t} V0 + tau2 / (4 kappa omega), with a given kappa (the
-    corrected one, or the printed one).
-
-    The lab's one copy: `Certificate.V_bound_series(t)` (teleop/theory/certificate.py, being
-    added in parallel) is to replace it for the corrected kappa."""
-    vb: np.ndarray = np.exp(-kappa * t) * cert.V0 + cert.tau2 / (4 * kappa * cert.omega)
-    return vb
-
-
 def _paper_bounds(cert: Certificate, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """V bound and error envelope with the paper's printed constants (eq. 59-62: p'/4 and
     kappa from the printed conditions)."""
@@ -55,7 +45,7 @@ def _paper_bounds(cert: Certificate, t: np.ndarray) -> tuple[np.ndarray, np.ndar
     if cert.theorem != "2" or not (k > 0) or not (cert.omega > 0):
         inf = np.full(len(t), math.inf)
         return inf, inf
-    vb = _V_bound_series(k, cert, t)
+    vb = cert.V_bound_series(t, kappa=k)
     return vb, np.sqrt(4.0 / cert.p_prime * vb)
 
 
@@ -65,7 +55,7 @@ def analyse(rrd: Path, claim_toml: Path | None,
     """Metrics at full rate and a down-sampled series from a cell's recording."""
     from teleop.observe.summary import bound_series, lyapunov_series
     from teleop.plan import make_plan
-    from teleop.recording.recorder import read_recording
+    from teleop.recording.reader import read_recording
     from teleop.scenario import load_scenario
 
     data = read_recording(rrd)
@@ -111,7 +101,7 @@ def analyse(rrd: Path, claim_toml: Path | None,
         cp = make_plan(load_scenario(claim_toml))
         cc = cp.cert
         if cc.theorem != "none" and cc.kappa > 0:
-            vb_claim = _V_bound_series(cc.kappa, cc, t)
+            vb_claim = cc.V_bound_series(t)
             env_claim = np.sqrt(cc.envelope_factor * vb_claim)
         M["claim.feasible"] = cc.feasible
         M["claim.feasible_paper"] = cc.feasible_paper
