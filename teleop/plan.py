@@ -57,7 +57,7 @@ def make_plan(ls: LoadedScenario, *, constants: dict[Site, RobotConstants] | Non
     with Robot(sc.robot.urdf, gravity=False, time_step_s=sc.run.dt_s) as rb:
         n = rb.n
         q0 = initial_positions(sc, n)
-        M0 = {s: rb.mass_matrix(q0[s]) for s in SITES}
+        M0 = {s: np.array(rb.mass_matrix(q0[s])) for s in SITES}
         tl = sc.robot.torque_max_nm
         if isinstance(tl, list) and len(tl) != n:
             raise ConfigError(f"robot.torque_max_nm: expected {n} entries, got {len(tl)}")

@@ -105,11 +105,11 @@ normal = [-1.0, 0.0, 0.0]
         rb.reset(q)
         target = np.array([0.85, 0.0])  # behind the wall
         for _ in range(4000):
-            qq, qd = rb.state()
+            qq, qd = map(np.array, rb.state())
             tau = 5.0 * (target - qq) - 2.0 * qd
             rb.apply_torque(tau)
             rb.step()
-        qq, qd = rb.state()
+        qq, qd = map(np.array, rb.state())
         tau = 5.0 * (target - qq) - 2.0 * qd
         assert np.linalg.norm(tau) > 0.2  # it really presses
         assert np.linalg.norm(qd) < 1e-2

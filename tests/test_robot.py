@@ -122,8 +122,8 @@ def test_panda_controls_seven_arm_joints_and_locks_fingers(panda: Robot) -> None
     assert panda.n == 7
     assert len(panda.locked_joints) == 2
     q = np.array([0.1, -0.5, 0.2, -2.0, 0.3, 1.5, 0.4])
-    assert panda.mass_matrix(q).shape == (7, 7)
-    assert panda.gravity(q).shape == (7,)
+    assert np.shape(panda.mass_matrix(q)) == (7, 7)
+    assert np.shape(panda.gravity(q)) == (7,)
     assert panda.coriolis(q, np.ones(7)).shape == (7,)
     assert panda.jacobian(q).shape == (6, 7)
     # The locked block: the 7x7 block of the full 9x9 mass matrix at the lock positions.
@@ -240,7 +240,7 @@ def test_christoffel_gives_coriolis_and_skew_property(
     h = 1e-5
     for t in np.linspace(0.0, 2.0, 9):
         q, qd = traj(t)
-        Mdot = (r.mass_matrix(traj(t + h)[0]) - r.mass_matrix(traj(t - h)[0])) / (2 * h)
+        Mdot = (np.array(r.mass_matrix(traj(t + h)[0])) - r.mass_matrix(traj(t - h)[0])) / (2 * h)
         C = r.christoffel(q, qd)
         N = Mdot - 2 * C
         scale = max(1.0, float(np.abs(Mdot).max()))
@@ -253,14 +253,14 @@ def test_planar2_free_motion_conserves_energy_and_momentum() -> None:
     """Zero torque for 1 s: kinetic energy and p1 = (M q')_1 (q1 is cyclic) stay put."""
     with Robot("planar2") as r:
         r.reset([0.3, 0.5], [1.5, -2.0])
-        q, qd = r.state()
+        q, qd = map(np.array, r.state())
         E0 = 0.5 * qd @ M_closed(q) @ qd
         p0 = (M_closed(q) @ qd)[0]
         zero = np.zeros(2)
         for _ in range(1000):
             r.apply_torque(zero)
             r.step()
-            q, qd = r.state()
+            q, qd = map(np.array, r.state())
             assert abs(0.5 * qd @ M_closed(q) @ qd - E0) < 2e-3 * E0
             assert abs((M_closed(q) @ qd)[0] - p0) < 2e-3 * abs(p0)
         assert np.abs(qd).min() > 0.1  # it moved freely: no motor held it
@@ -273,12 +273,12 @@ def test_planar2_torque_step_matches_forward_dynamics() -> None:
         r.reset(q0, qd0)
         r.apply_torque(tau)
         r.step()
-        q1, qd1 = r.state()
+        q1, qd1 = map(np.array, r.state())
         qdd = np.linalg.solve(M_closed(q0), tau - C_closed(q0, qd0) @ qd0)
         np.testing.assert_allclose(qd1, qd0 + r.time_step_s * qdd, rtol=0, atol=1e-9)
         # Torques are cleared by every step: the next step without a torque is free motion.
         r.step()
-        _, qd2 = r.state()
+        _, qd2 = map(np.array, r.state())
         qdd_free = np.linalg.solve(M_closed(q1), -C_closed(q1, qd1) @ qd1)
         np.testing.assert_allclose(qd2, qd1 + r.time_step_s * qdd_free, rtol=0, atol=1e-9)
 
@@ -288,13 +288,31 @@ def test_state_reset_roundtrip_and_shapes(iiwa: Robot) -> None:
     qd = np.linspace(1.0, -1.0, 7)
     iiwa.reset(q, qd)
     q1, qd1 = iiwa.state()
-    assert q1.dtype == np.float64 and qd1.dtype == np.float64
+    assert all(type(x) is float for x in q1 + qd1)  # the engine computes on Python floats
     np.testing.assert_allclose(q1, q, atol=1e-15)
     np.testing.assert_allclose(qd1, qd, atol=1e-15)
     with pytest.raises(ValueError):
         iiwa.reset(np.zeros(6))
     with pytest.raises(ValueError):
         iiwa.apply_torque(np.zeros(6))
+
+
+@pytest.mark.parametrize("fixture", ["iiwa", "panda"])
+def test_accessors_take_lists_or_arrays_alike(fixture: str, request: pytest.FixtureRequest) -> None:
+    """The engine hands its own lists straight to PyBullet; any other caller may pass arrays
+    (converted, never handed to PyBullet: they can segfault it). A wrong length is an error,
+    not a silently padded call (the panda's mass matrix would accept 7 of its 9 DOFs)."""
+    r: Robot = request.getfixturevalue(fixture)
+    q = random_q(r, np.random.default_rng(5))
+    assert r.gravity(q.tolist()) == r.gravity(q)
+    assert np.array_equal(np.array(r.mass_matrix(q.tolist())), np.array(r.mass_matrix(q)))
+    assert np.shape(r.mass_matrix(q)) == (r.n, r.n)
+    with pytest.raises(ValueError, match="joint values"):
+        r.gravity(q.tolist()[:-1])
+    with pytest.raises(ValueError, match="joint values"):
+        r.mass_matrix([*q.tolist(), 0.0])
+    with pytest.raises(ValueError, match="entries"):
+        r.apply_torque([0.0] * (r.n - 1))
 
 
 def test_close_and_context_manager() -> None:

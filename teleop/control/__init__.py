@@ -1,4 +1,4 @@
-"""Controllers as pure step functions: numpy in, torque and new state out; no I/O, no clock."""
+"""Controllers as pure step functions on lists of floats; no I/O, no clock."""
 
 from teleop.control.base import Controller, make_controller
 

@@ -1,39 +1,57 @@
 """One interface for every controller a site can run.
 
-A controller is pure: ``step(state, obs, remote) -> (torque, new_state)`` with numpy only.
-At tick k a site calls ``outgoing(state, obs)`` for the sample it publishes (the proxy's position
-and velocity for ``didi``, the robot's for the others), then ``step``. ``remote`` is the newest
+A controller is pure: ``step(state, obs, remote) -> (torque, new_state)``, no I/O, no clock. At
+tick k a site calls ``outgoing(state, obs)`` for the sample it publishes (the proxy's position and
+velocity for ``didi``, the robot's for the others), then ``step``. ``remote`` is the newest
 received sample of the other site, as held at this tick.
+
+Everything is a list of Python floats, one per joint: for n = 2..7 elementwise arithmetic on
+floats costs a fraction of numpy's calls on tiny arrays, and IEEE +, -, * give the same doubles
+either way. The one reduction, ``||q'||^2``, comes in the observation, summed by numpy (a Python
+loop may sum in another order than numpy's dot, which the trajectories were pinned with).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from teleop.control.proxy import Proxy, ProxyState
+from teleop.control.proxy import ProxyState, zoh_rows
 from teleop.net.roles import Site
-from teleop.theory.gains import Gains, SiteGains, Vec
+from teleop.theory.gains import Gains, Vec
 
 CONTROLLER_TYPES = ("didi", "didi-direct", "p+d", "pd+d")
 
 
-@dataclass(frozen=True)
-class Observation:
+def floats(v: Vec | list[float]) -> list[float]:
+    """A vector as a list of floats (no copy when it is one already)."""
+    return v if type(v) is list else np.asarray(v, dtype=np.float64).tolist()
+
+
+class Observation(NamedTuple):
     """The robot as read at the start of a tick."""
 
-    q: Vec
-    qd: Vec
+    q: list[float]
+    qd: list[float]
+    qd2: float  # q'.q', summed by numpy: float(np.dot(qd, qd))
 
 
-@dataclass(frozen=True)
 class Remote:
-    """The other site's sample in use: a position and a velocity (what the wire carries)."""
+    """A site's sample: a position and a velocity (what the wire carries), as lists of floats.
 
-    q: Vec
-    qd: Vec
+    Built from lists (a controller's ``outgoing``) or from decoded rows (arrays), converted once
+    here: a sample is held for many ticks, and every controller reads it as lists.
+    """
+
+    __slots__ = ("q", "qd")
+
+    def __init__(self, q: Vec | list[float], qd: Vec | list[float]) -> None:
+        self.q: list[float] = floats(q)
+        self.qd: list[float] = floats(qd)
+
+    def __repr__(self) -> str:
+        return f"Remote(q={self.q}, qd={self.qd})"
 
 
 class Controller(Protocol):
@@ -44,7 +62,12 @@ class Controller(Protocol):
 
     def outgoing(self, state: Any, obs: Observation) -> Remote: ...
 
-    def step(self, state: Any, obs: Observation, remote: Remote) -> tuple[Vec, Any]: ...
+    def step(self, state: Any, obs: Observation, remote: Remote) -> tuple[list[float], Any]: ...
+
+
+def _cols(*vs: Vec) -> list[tuple[float, ...]]:
+    """Per-joint tuples of the given diagonals (as Python floats)."""
+    return list(zip(*(np.asarray(v, dtype=np.float64).tolist() for v in vs), strict=True))
 
 
 class Didi:
@@ -56,56 +79,35 @@ class Didi:
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
         self.sigma = g.sigma
-        self.c = c
-        self._sigma_c = self.sigma * self.c  # evaluated first in K's expression, as written
-        self.P, self.D, self.K0 = sg.P, sg.D, sg.K0
-        self.proxy = Proxy(M_hat=sg.M_hat, K_hat=sg.K_hat, D_hat=g.D_hat, P=sg.P,
-                           P_hat=g.P_hat, sigma_hat=g.sigma_hat, dt_s=dt_s)
-        # per-joint (K0, P, D) as Python floats for `step_lists`
-        self._gains_l = list(zip(np.asarray(sg.K0, float).tolist(),
-                                 np.asarray(sg.P, float).tolist(),
-                                 np.asarray(sg.D, float).tolist(), strict=True))
+        self._sigma_c = self.sigma * c  # evaluated first in K's expression, as written
+        zoh = zoh_rows(M_hat=sg.M_hat, K_hat=sg.K_hat, D_hat=g.D_hat, P=sg.P, P_hat=g.P_hat,
+                       sigma_hat=g.sigma_hat, dt_s=dt_s)
+        # per joint: (K0, P, D) of the law, then the proxy's exact ZOH row
+        self._joints = [(*law, *z) for law, z in zip(_cols(sg.K0, sg.P, sg.D), zoh, strict=True)]
 
     def initial_state(self, q0: Vec) -> ProxyState:
         # default start: the proxy on its robot, at rest
-        return ProxyState(np.array(q0, float), np.zeros(len(q0)))
+        return ProxyState(floats(q0), [0.0] * len(q0))
 
     def outgoing(self, state: ProxyState, obs: Observation) -> Remote:
         return Remote(state.qh, state.qhd)
 
     def step(self, state: ProxyState, obs: Observation,
-             remote: Remote) -> tuple[Vec, ProxyState]:
-        q, qd = obs.q, obs.qd
-        e = q - state.qh
-        s = qd + self.sigma * e  # eq. 32
-        K = self.K0 + self._sigma_c * float(qd.dot(qd))  # K_i(q') = K0 + sigma c ||q'||^2 I
-        tau = -K * s - self.P * e - self.D * qd  # eq. 34
-        # only the received proxy *position* enters (eq. 28)
-        return tau, self.proxy.step(state, q, remote.q)
-
-    def step_lists(self, qh: list[float], qhd: list[float], q: list[float], qd: list[float],
-                   qd2: float, qh_remote: list[float]
-                   ) -> tuple[list[float], list[float], list[float]]:
-        """``step`` on lists of floats, for a site's tick: ``(tau, qh+, qhd+)``.
-
-        The same operations in the same order on the same doubles, so bit-identical to
-        ``step``. ``qd2 = float(qd.dot(qd))`` comes from the caller: a numpy dot may sum in
-        another order (or fuse) than a Python loop, so the caller takes it from numpy as
-        ``step`` does."""
+             remote: Remote) -> tuple[list[float], ProxyState]:
         sig = self.sigma
-        kd = self._sigma_c * qd2
+        kd = self._sigma_c * obs.qd2  # K_i(q') = K0 + sigma c ||q'||^2 I
         tau: list[float] = []
         nqh: list[float] = []
         nqhd: list[float] = []
-        # one loop for the law and the proxy's step (`Proxy.step` per joint, its terms summed
-        # in the same order): a third of the cost of three comprehensions at n = 2..7
-        for (k0, p, d), (a0, a1, a2, a3, b0, b1, b2, b3), x, v, h, hd, r in zip(
-                self._gains_l, self.proxy.rows, q, qd, qh, qhd, qh_remote, strict=True):
+        # one loop for the law and the proxy's step: a third of the cost of three
+        # comprehensions at n = 2..7. Only the received proxy *position* enters (eq. 28).
+        for (k0, p, d, a0, a1, a2, a3, b0, b1, b2, b3), x, v, h, hd, r in zip(
+                self._joints, obs.q, obs.qd, state.qh, state.qhd, remote.q, strict=True):
             e = x - h
             tau.append(-(k0 + kd) * (v + sig * e) - p * e - d * v)  # eq. 32, 34
             nqh.append(a0 * h + a1 * hd + a2 * x + a3 * r)  # eq. 28, exact ZOH
             nqhd.append(b0 * h + b1 * hd + b2 * x + b3 * r)
-        return tau, nqh, nqhd
+        return tau, ProxyState(nqh, nqhd)
 
 
 class DidiDirect:
@@ -116,9 +118,9 @@ class DidiDirect:
 
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
-        self.sigma, self.c = g.sigma, c
-        self._sigma_c = self.sigma * self.c
-        self.P, self.D, self.K0 = sg.P, sg.D, sg.K0
+        self.sigma = g.sigma
+        self._sigma_c = self.sigma * c
+        self._joints = _cols(sg.K0, sg.P, sg.D)
 
     def initial_state(self, q0: Vec) -> None:
         return None
@@ -126,12 +128,14 @@ class DidiDirect:
     def outgoing(self, state: None, obs: Observation) -> Remote:
         return Remote(obs.q, obs.qd)
 
-    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[Vec, None]:
-        q, qd = obs.q, obs.qd
-        e = q - remote.q
-        s = qd + self.sigma * e  # eq. 7
-        K = self.K0 + self._sigma_c * float(qd.dot(qd))
-        return -K * s - self.P * e - self.D * qd, None  # eq. 10
+    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
+        sig = self.sigma
+        kd = self._sigma_c * obs.qd2
+        tau: list[float] = []
+        for (k0, p, d), x, v, r in zip(self._joints, obs.q, obs.qd, remote.q, strict=True):
+            e = x - r
+            tau.append(-(k0 + kd) * (v + sig * e) - p * e - d * v)  # eq. 7, 10
+        return tau, None
 
 
 class PD:
@@ -141,8 +145,8 @@ class PD:
     sends = "robot"
 
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
-        sg: SiteGains = g.site(site)
-        self.P, self.D = sg.P, sg.D
+        sg = g.site(site)
+        self._joints = _cols(sg.P, sg.D)
 
     def initial_state(self, q0: Vec) -> None:
         return None
@@ -150,8 +154,9 @@ class PD:
     def outgoing(self, state: None, obs: Observation) -> Remote:
         return Remote(obs.q, obs.qd)
 
-    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[Vec, None]:
-        return -self.P * (obs.q - remote.q) - self.D * obs.qd, None
+    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
+        return [-p * (x - r) - d * v for (p, d), x, v, r in
+                zip(self._joints, obs.q, obs.qd, remote.q, strict=True)], None
 
 
 class PDD:
@@ -162,7 +167,7 @@ class PDD:
 
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
-        self.K_v, self.Kp_eps, self.D = sg.K_v, sg.K_p + sg.P_eps, sg.D
+        self._joints = _cols(sg.K_v, sg.K_p + sg.P_eps, sg.D)
 
     def initial_state(self, q0: Vec) -> None:
         return None
@@ -170,10 +175,9 @@ class PDD:
     def outgoing(self, state: None, obs: Observation) -> Remote:
         return Remote(obs.q, obs.qd)
 
-    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[Vec, None]:
-        tau = -self.K_v * (obs.qd - remote.qd) - self.Kp_eps * (obs.q - remote.q) \
-            - self.D * obs.qd
-        return tau, None
+    def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
+        return [-kv * (v - rv) - kp * (x - r) - d * v for (kv, kp, d), x, v, r, rv in
+                zip(self._joints, obs.q, obs.qd, remote.q, remote.qd, strict=True)], None
 
 
 _TYPES: dict[str, type[Didi] | type[DidiDirect] | type[PD] | type[PDD]] = {

@@ -579,13 +579,14 @@ class SampleBatcher:
         self.run, self.token, self.src, self.n = run, token, src, n
         self._seq0 = -1
         self._t: list[float] = []
-        self._q: list[FloatArray] = []
-        self._qd: list[FloatArray] = []
+        self._q: list[Sequence[float] | FloatArray] = []
+        self._qd: list[Sequence[float] | FloatArray] = []
 
     def __len__(self) -> int:
         return len(self._t)
 
-    def add(self, seq: int, t: float, q: FloatArray, qd: FloatArray) -> None:
+    def add(self, seq: int, t: float, q: Sequence[float] | FloatArray,
+            qd: Sequence[float] | FloatArray) -> None:
         if not self._t:
             self._seq0 = int(seq)
         elif seq != self._seq0 + len(self._t):

@@ -78,8 +78,9 @@ class TraceBuffer:
     """Preallocated rows; ``flush()`` hands out the filled rows as a SiteTrace.
 
     The columns in ``cols`` are views of two row-major blocks, one for the vector fields and M
-    (``VEC_FIELDS`` then M flattened) and one for the scalars (``SCALAR_FIELDS``), so that
-    ``put_row`` writes a whole tick with two copies instead of one per column.
+    (``VEC_FIELDS`` then M flattened) and one for the scalars (``SCALAR_FIELDS``). ``put`` packs
+    a tick's Python floats straight into the blocks' memory: one C call per block, ~3x faster
+    than numpy's per-element conversion of a list (native doubles: the bytes are the floats').
     """
 
     def __init__(self, site: Site, n: int, capacity: int) -> None:
@@ -90,17 +91,13 @@ class TraceBuffer:
         # zero-length axis cannot be cast); the columns are views of the first `capacity` rows
         vec_block = np.zeros((max(capacity, 1), nv + n * n))
         scal_block = np.zeros((max(capacity, 1), len(SCALAR_FIELDS)))
-        self._vec = vec_block[:capacity]
-        self._scal = scal_block[:capacity]
-        self.cols: dict[str, Arr] = {k: self._vec[:, j * n:(j + 1) * n]
+        vec, scal = vec_block[:capacity], scal_block[:capacity]
+        self.cols: dict[str, Arr] = {k: vec[:, j * n:(j + 1) * n]
                                      for j, k in enumerate(VEC_FIELDS)}
-        self.cols["M"] = self._vec[:, nv:].reshape(capacity, n, n)  # a view, not a copy
+        self.cols["M"] = vec[:, nv:].reshape(capacity, n, n)  # a view, not a copy
         for j, k in enumerate(SCALAR_FIELDS):
-            self.cols[k] = self._scal[:, j]
+            self.cols[k] = scal[:, j]
         self.i = 0
-        # `put_row_values` packs a row of Python floats straight into the blocks' memory: one
-        # C call, ~3x faster than numpy's per-element conversion of a list (native doubles,
-        # so the bytes are the floats' own)
         self._vec_mem = vec_block.data.cast("B")
         self._scal_mem = scal_block.data.cast("B")
         self._vec_row = struct.Struct(f"{nv + n * n}d")
@@ -110,28 +107,22 @@ class TraceBuffer:
     def full(self) -> bool:
         return self.i >= self.capacity
 
-    def row(self, tick: int) -> int:
+    def put(self, tick: int, values: list[float], scalars: tuple[float, ...]) -> int:
+        """Write one tick: ``values`` the ``VEC_FIELDS`` in order then M row-major, ``scalars``
+        the ``SCALAR_FIELDS`` in order. Returns the row index."""
         i = self.i
         self.tick[i] = tick
-        self.i += 1
-        return i
-
-    def put_row(self, tick: int, vecs: tuple[Arr, ...], M: Arr,
-                scalars: tuple[float, ...]) -> int:
-        """Write one tick: ``vecs`` are the ``VEC_FIELDS`` in order, ``M`` is n x n, ``scalars``
-        the ``SCALAR_FIELDS`` in order. Returns the row index."""
-        i = self.row(tick)
-        np.concatenate((*vecs, M.reshape(-1)), out=self._vec[i])
-        self._scal[i] = scalars
-        return i
-
-    def put_row_values(self, tick: int, values: list[float], scalars: tuple[float, ...]) -> int:
-        """``put_row`` from one flat list: the ``VEC_FIELDS`` in order, then M row-major (the
-        engine computes on floats: one list into the row costs less than eight arrays)."""
-        i = self.row(tick)
+        self.i = i + 1
         self._vec_row.pack_into(self._vec_mem, i * self._vec_row.size, *values)
         self._scal_row.pack_into(self._scal_mem, i * self._scal_row.size, *scalars)
         return i
+
+    def set_last(self, tick: int, field: str, value: float) -> None:
+        """Amend scalar ``field`` of the last row written, which must be tick ``tick``."""
+        i = self.i - 1
+        if i < 0 or self.tick[i] != tick:
+            raise ValueError(f"tick {tick} is not the last row written")
+        self.cols[field][i] = value
 
     def flush(self) -> SiteTrace | None:
         if self.i == 0:

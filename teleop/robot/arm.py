@@ -17,10 +17,10 @@ Every PyBullet call gets plain lists (numpy arrays can segfault the process) and
 from __future__ import annotations
 
 import contextlib
-import itertools
 import math
 import os
 import pathlib
+from collections.abc import Sequence
 from types import TracebackType
 from typing import Any
 
@@ -33,6 +33,9 @@ from teleop.errors import ConfigError
 from teleop.theory.constants import christoffel_matrix, christoffel_tensor
 
 FloatArray = npt.NDArray[np.float64]
+#: a joint-space vector: a list of floats (the engine's own, used as it is) or anything numpy
+#: reads as one (converted, its shape checked)
+Joints = list[float] | npt.ArrayLike
 
 ASSETS_DIR = pathlib.Path(__file__).resolve().parent / "assets"
 
@@ -185,13 +188,12 @@ class Robot:
         self._ctrl_in_full = np.array([movable.index(j) for j in controlled], dtype=np.intp)
         self._lock_in_full = np.array([movable.index(j) for j in locked], dtype=np.intp)
         self._padded = self._ndof != self._n
-        self._full_template = np.zeros(self._ndof)
-        self._full_template[self._lock_in_full] = locked_pos
+        # every DOF at its lock position (controlled ones filled in per call), and all at 0
+        full_template = np.zeros(self._ndof)
+        full_template[self._lock_in_full] = locked_pos
+        self._full_template: list[float] = full_template.tolist()
         self._zeros_full = [0.0] * self._ndof
-        self._ix = np.ix_(self._ctrl_in_full, self._ctrl_in_full)
-        # the same index maps as lists, for the list paths of the per-tick engine
         self._ctrl_pos: list[int] = self._ctrl_in_full.tolist()
-        self._full_template_l: list[float] = self._full_template.tolist()
 
         self._lower = np.array(lower)
         self._upper = np.array(upper)
@@ -258,11 +260,6 @@ class Robot:
         return list(self._link_names)
 
     @property
-    def controlled_joints(self) -> list[int]:
-        """PyBullet joint indices of the controlled joints."""
-        return list(self._controlled)
-
-    @property
     def locked_joints(self) -> dict[int, float]:
         """PyBullet joint index -> locked position of the movable joints that are not controlled."""
         return dict(zip(self._locked, self._locked_pos, strict=True))
@@ -297,32 +294,23 @@ class Robot:
         for j, q0 in zip(self._locked, self._locked_pos, strict=True):
             p.resetJointState(body, j, q0, 0.0, physicsClientId=cid)
 
-    def state(self) -> tuple[FloatArray, FloatArray]:
-        """`(q, qd)` of the controlled joints, float64."""
-        q, qd = self.state_lists()
-        return np.array(q, dtype=np.float64), np.array(qd, dtype=np.float64)
-
-    def state_lists(self) -> tuple[list[float], list[float]]:
-        """`state()` as lists of floats (the per-tick engine computes on floats)."""
+    def state(self) -> tuple[list[float], list[float]]:
+        """`(q, qd)` of the controlled joints."""
         states = p.getJointStates(self._body, self._controlled, physicsClientId=self._cid)
         return [s[0] for s in states], [s[1] for s in states]
 
     # -- dynamics -------------------------------------------------------------------------------
-    def mass_matrix(self, q: npt.ArrayLike) -> FloatArray:
-        """`M(q)` (n x n) of the controlled joints, locked joints at their lock positions."""
+    def mass_matrix(self, q: Joints) -> Sequence[Sequence[float]]:
+        """`M(q)` (n rows of n) of the controlled joints, locked joints at their lock positions
+        (`np.array(...)` makes it a matrix)."""
         M = p.calculateMassMatrix(self._body, self._full(q), physicsClientId=self._cid)
-        # np.fromiter over the flattened rows: np.array on a tuple of tuples is ~3x slower
-        nf = self._ndof
-        full = np.fromiter(itertools.chain.from_iterable(M), np.float64, nf * nf).reshape(nf, nf)
-        return full[self._ix] if self._padded else full
-
-    def mass_matrix_flat(self, q: list[float]) -> list[float]:
-        """`mass_matrix(q)` row-major as a list, from `q` as a list (the engine's path)."""
-        M = p.calculateMassMatrix(self._body, self._full_l(q), physicsClientId=self._cid)
         if self._padded:
             cp = self._ctrl_pos
-            return [M[a][b] for a in cp for b in cp]
-        return list(itertools.chain.from_iterable(M))
+            return [[M[a][b] for b in cp] for a in cp]
+        return M  # type: ignore[no-any-return]
+
+    def _mass_matrix_array(self, q: FloatArray) -> FloatArray:
+        return np.array(self.mass_matrix(q), dtype=np.float64)
 
     def inverse_dynamics(
         self, q: npt.ArrayLike, qd: npt.ArrayLike, qdd: npt.ArrayLike
@@ -334,18 +322,10 @@ class Robot:
         )
         return self._ctrl(tau)
 
-    def gravity(self, q: npt.ArrayLike) -> FloatArray:
+    def gravity(self, q: Joints) -> list[float]:
         """`g(q) = ID(q, 0, 0)`; zero if the robot was made with `gravity=False`."""
         tau = p.calculateInverseDynamics(
             self._body, self._full(q), self._zeros_full, self._zeros_full,
-            physicsClientId=self._cid,
-        )
-        return self._ctrl(tau)
-
-    def gravity_list(self, q: list[float]) -> list[float]:
-        """`gravity(q)` with `q` and the result as lists (the engine's path)."""
-        tau = p.calculateInverseDynamics(
-            self._body, self._full_l(q), self._zeros_full, self._zeros_full,
             physicsClientId=self._cid,
         )
         if self._padded:
@@ -362,7 +342,7 @@ class Robot:
 
     def christoffel_tensor(self, q: npt.ArrayLike) -> FloatArray:
         """`Gamma[k, j, l]` at `q` by central differences of M (eps 1e-6)."""
-        return christoffel_tensor(self.mass_matrix, self._vec(q, "q"))
+        return christoffel_tensor(self._mass_matrix_array, self._vec(q, "q"))
 
     def christoffel(self, q: npt.ArrayLike, x: npt.ArrayLike) -> FloatArray:
         """The Christoffel matrix `C(q, x)` (n x n): `M' - 2 C(q, q')` is skew (THEORY.md P.2)."""
@@ -405,19 +385,13 @@ class Robot:
         return self.link_pose(self._ee_link)[0]
 
     # -- actuation ------------------------------------------------------------------------------
-    def apply_torque(self, tau: npt.ArrayLike) -> None:
+    def apply_torque(self, tau: Joints) -> None:
         """Joint torques (N m) for the next `step` only; not saturated here (the caller counts)."""
-        t = np.asarray(tau, dtype=np.float64).tolist()
+        t = tau if type(tau) is list else np.asarray(tau, dtype=np.float64).tolist()
         if len(t) != self._n:
             raise ValueError(f"tau has {len(t)} entries, robot {self._name} has {self._n} joints")
         p.setJointMotorControlArray(
             self._body, self._controlled, p.TORQUE_CONTROL, forces=t, physicsClientId=self._cid
-        )
-
-    def apply_torque_list(self, tau: list[float]) -> None:
-        """`apply_torque` for a list of exactly `n` floats (the engine's path: no conversion)."""
-        p.setJointMotorControlArray(
-            self._body, self._controlled, p.TORQUE_CONTROL, forces=tau, physicsClientId=self._cid
         )
 
     def step(self) -> None:
@@ -452,36 +426,26 @@ class Robot:
             raise ValueError(f"{what} must have shape ({self._n},), got {a.shape}")
         return a
 
-    def _full(self, q: Any) -> list[float]:
-        """Controlled joint positions -> all movable DOFs (locked ones at their lock position)."""
-        if not self._padded:
-            out: list[float] = q.tolist() if isinstance(q, np.ndarray) else [float(v) for v in q]
-            if len(out) != self._n:
-                raise ValueError(f"expected {self._n} joint values, got {len(out)}")
-            return out
-        full = self._full_template.copy()
-        full[self._ctrl_in_full] = q
-        return full.tolist()
+    def _full(self, q: Joints) -> list[float]:
+        """Controlled joint positions -> all movable DOFs (locked ones at their lock position),
+        as a list: PyBullet gets plain lists (FACTS.md). A list (the engine's own state) is
+        taken as it is; anything else is converted, its shape checked."""
+        return self._pad(q, self._full_template)
 
-    def _full_l(self, q: list[float]) -> list[float]:
-        """`_full` for a list of `n` floats (no checks: the engine's own state)."""
-        if not self._padded:
-            return q
-        full = self._full_template_l.copy()
-        for i, j in enumerate(self._ctrl_pos):
-            full[j] = q[i]
-        return full
-
-    def _full_vel(self, qd: Any) -> list[float]:
+    def _full_vel(self, qd: Joints) -> list[float]:
         """Controlled joint velocities / accelerations -> all DOFs (locked ones at 0)."""
+        return self._pad(qd, self._zeros_full)
+
+    def _pad(self, v: Joints, template: list[float]) -> list[float]:
+        x: list[float] = v if type(v) is list else self._vec(v, "joint vector").tolist()
+        if len(x) != self._n:
+            raise ValueError(f"expected {self._n} joint values, got {len(x)}")
         if not self._padded:
-            out: list[float] = qd.tolist() if isinstance(qd, np.ndarray) else [float(v) for v in qd]
-            if len(out) != self._n:
-                raise ValueError(f"expected {self._n} joint values, got {len(out)}")
-            return out
-        full = np.zeros(self._ndof)
-        full[self._ctrl_in_full] = qd
-        return full.tolist()
+            return x
+        full = template.copy()
+        for i, j in enumerate(self._ctrl_pos):
+            full[j] = x[i]
+        return full
 
     def _ctrl(self, tau_full: Any) -> FloatArray:
         a = np.array(tau_full, dtype=np.float64)

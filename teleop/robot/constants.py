@@ -15,6 +15,8 @@ import os
 import pathlib
 import tempfile
 
+import numpy as np
+
 from teleop.robot.arm import Robot, resolve_urdf
 from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_constants
 
@@ -72,7 +74,7 @@ def constants_for(
             return cached
     with Robot(str(path), gravity=False) as robot:
         rc = estimate_constants(
-            robot.mass_matrix,
+            lambda q: np.array(robot.mass_matrix(q)),
             robot.joint_lower,
             robot.joint_upper,
             n_samples=n_samples,

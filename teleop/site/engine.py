@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import chain
 from typing import Any, Protocol
 
 import numpy as np
 
-from teleop.control.base import Didi, Observation, Remote, make_controller
-from teleop.control.proxy import ProxyState
+from teleop.control.base import Observation, Remote, make_controller
 from teleop.net.roles import Site, other
 from teleop.observe.telemetry import TraceBuffer
 from teleop.plan import Plan
@@ -125,156 +125,74 @@ class SiteEngine:
         self.substeps = sc.run.physics_substeps
         self.ctrl = make_controller(plan.gains, site, plan.constants[site].c, self.dt)
         self.q0 = plan.q0[site]
-        # The proxy controller (didi, what every shipped scenario runs) has a kernel on lists
-        # of floats: its tick (`_tick_lists`) computes elementwise on Python floats, which for
-        # n = 2..7 costs a fraction of the numpy calls on tiny arrays, and takes only the dot
-        # products from numpy (their summation order is numpy's). Same operations in the same
-        # order on the same doubles: the trajectory is bit-identical to the generic tick's.
-        self._didi = self.ctrl if isinstance(self.ctrl, Didi) else None
-        self.state = self.ctrl.initial_state(self.q0)
+        self.state: Any = self.ctrl.initial_state(self.q0)  # the controller's (ProxyState: didi)
         robot.reset(self.q0)
-        self.gravity_on = True
         self.grav_err = sc.robot.gravity_error
-        lim = plan.robot.torque_limit
-        self.tau_lim = None if lim is None else np.asarray(lim, float)
-        self.vbar = plan.vbar[site]
-        self.lower, self.upper = plan.robot.joint_lower, plan.robot.joint_upper
         self.v2 = V2Accumulator(plan.gains.site(site).Q, plan.dbar[site], plan.gains.gamma,
                                 self.dt)
         self.buf = TraceBuffer(site, self.n, trace_capacity)
         self.counts = {"saturated": 0, "speed_over": 0, "joint_limit": 0, "age_over_dbar": 0}
-        self.dbar_remote = plan.dbar[other(site)]  # the delay bound of the samples we receive
+        self.hold_damping = sc.run.hold_damping_nms
         # constants of the per-tick checks, computed once (the same floats as written inline)
         self._g_scale = 1.0 + self.grav_err
-        self._lower_tol = self.lower - 1e-6
-        self._upper_tol = self.upper + 1e-6
-        self._vbar2 = self.vbar * self.vbar
-        self._age_limit = self.dbar_remote * (1 + 1e-9) + 1e-12
-        self.hold_damping = sc.run.hold_damping_nms
-        # the same constants as lists, for `_tick_lists`
-        self._lower_tol_l: list[float] = self._lower_tol.tolist()
-        self._upper_tol_l: list[float] = self._upper_tol.tolist()
-        self._lim_l: list[float] | None = None
-        self._nlim_l: list[float] = []
-        if self.tau_lim is not None:
-            self._lim_l = self.tau_lim.tolist()
-            self._nlim_l = (-self.tau_lim).tolist()
-        # remote.q as a list, cached by the identity of the sample in use (held for many ticks)
-        self._rq_of: Remote | None = None
-        self._rq_l: list[float] = []
+        vbar = plan.vbar[site]
+        self._vbar2 = vbar * vbar
+        lo, hi = plan.robot.joint_lower, plan.robot.joint_upper
+        self._lower_tol: list[float] = (lo - 1e-6).tolist()
+        self._upper_tol: list[float] = (hi + 1e-6).tolist()
+        # the delay bound of the samples we receive
+        self._age_limit = plan.dbar[other(site)] * (1 + 1e-9) + 1e-12
+        lim = plan.robot.torque_limit
+        self._lim: list[float] | None = None if lim is None else np.asarray(lim, float).tolist()
+        self._nlim: list[float] = [] if lim is None else (-np.asarray(lim, float)).tolist()
 
-    @property
-    def state(self) -> Any:
-        """The controller's state (a ``ProxyState`` for didi)."""
-        if self._didi is not None:
-            return ProxyState(self._qh_a, self._qhd_a)
-        return self._state
-
-    @state.setter
-    def state(self, st: Any) -> None:
-        if self._didi is not None:
-            # the list kernel's state: the proxy as lists, and as the arrays it sends
-            self._qh_a = np.array(st.qh, dtype=np.float64)
-            self._qhd_a = np.array(st.qhd, dtype=np.float64)
-            self._qh_l: list[float] = self._qh_a.tolist()
-            self._qhd_l: list[float] = self._qhd_a.tolist()
-        else:
-            self._state = st
-
-    def _count(self, sat: bool, speed_over: bool, jl: bool, age: float) -> None:
-        """Count one tick's bound checks (both ticks). The held sample is used until the next
-        tick: the proof needs age + dt <= dbar."""
-        counts = self.counts
-        counts["saturated"] += sat
-        counts["speed_over"] += speed_over
-        counts["joint_limit"] += jl
-        counts["age_over_dbar"] += age + self.dt > self._age_limit
+    def _observe(self) -> tuple[Observation, Vec, Vec]:
+        """The robot now, as the controller sees it and as arrays (for the agent)."""
+        q, qd = self.robot.state()
+        q_a = np.array(q)
+        qd_a = np.array(qd)
+        # ||q'||^2 from numpy, on arrays: its summation order is the one the trajectories have
+        return Observation(q, qd, float(qd_a.dot(qd_a))), q_a, qd_a
 
     def decoupled_remote(self, last: Held) -> Held:
         """The remote input of a safe hold: this site's own proxy (or robot) position, at rest,
         so the proxy-proxy coupling exerts no force. It keeps the send time of the last real
         sample, so the age at use still tells how stale the link is."""
-        own = self.ctrl.outgoing(self.state, Observation(*self.robot.state()))
-        return Held(last.seq, last.t_send_s, Remote(own.q.copy(), np.zeros(self.n)))
+        own = self.ctrl.outgoing(self.state, self._observe()[0])
+        return Held(last.seq, last.t_send_s, Remote(own.q.copy(), [0.0] * self.n))
 
     def initial_remote(self) -> Held:
         """Until a sample arrives: the other proxy's start position, stamped t = 0."""
-        q0j = self.plan.q0[other(self.site)]
-        return Held(-1, 0.0, Remote(q0j.copy(), np.zeros(self.n)))
+        return Held(-1, 0.0, Remote(self.plan.q0[other(self.site)], [0.0] * self.n))
 
-    def tick(self, k: int, held: Held, *, period_s: float = 0.0, overrun: bool = False,
-             hold: bool = False, t_now_s: float | None = None,
+    def tick(self, k: int, held: Held, *, period_s: float = 0.0, t_now_s: float | None = None,
              coupling: float = 1.0) -> Remote:
-        """One tick. ``t_now_s``: when the sample is used (wall clock, since the run's start);
-        default the scheduled tick time ``k dt`` (lockstep).
+        """One tick; returns the sample to publish. ``t_now_s``: when the sample is used (wall
+        clock, since the run's start); default the scheduled tick time ``k dt`` (lockstep).
 
         Safe hold (``coupling`` < 1, wall clock, peer lost): the controller's torque is blended
         with pure damping ``-hold_damping q'`` as ``c tau + (1 - c) tau_hold``; the site ramps
         ``c`` back to 1 on recovery so that re-coupling makes no torque jump. ``held`` is then
-        the site's own proxy (decoupled from the remote one), see ``decoupled_remote``."""
-        if self._didi is not None:
-            return self._tick_lists(k, held, period_s, overrun, hold, t_now_s, coupling)
-        t = k * self.dt
-        rb = self.robot
-        q, qd = rb.state()
-        obs = Observation(q, qd)
-        out = self.ctrl.outgoing(self.state, obs)
-        tau, self.state = self.ctrl.step(self.state, obs, held.remote)
-        if coupling < 1.0:
-            tau = coupling * tau - (1.0 - coupling) * self.hold_damping * qd
-        applied, measured = self.agent.torque(t, q, qd)
-        g = rb.gravity(q)
-        cmd = tau + self._g_scale * g
-        sat = False
-        if self.tau_lim is not None:
-            clipped = np.clip(cmd, -self.tau_lim, self.tau_lim)
-            sat = bool(np.count_nonzero(clipped != cmd))
-            cmd = clipped
-        total = cmd + applied
-        for _ in range(self.substeps):
-            rb.apply_torque(total)
-            rb.step()
-        # external torque in the bound checks: the agent's plus the gravity-compensation error
-        ext = measured + self.grav_err * g if self.grav_err else measured
-        age = (t if t_now_s is None else t_now_s) - held.t_send_s
-        speed_over = float(qd.dot(qd)) > self._vbar2
-        jl = bool(np.count_nonzero(q < self._lower_tol) or np.count_nonzero(q > self._upper_tol))
-        self._count(sat, speed_over, jl, age)
-        # one row: VEC_FIELDS = q, qd, qh, qhd, tau, tau_ext, tau_cmd, remote_q; then M; then
-        # SCALAR_FIELDS = age_s, V2, saturated, speed_over, joint_limit, tau_ext_norm, overrun,
-        # period_s, hold (|ext| = sqrt(ext . ext), what np.linalg.norm computes)
-        self.buf.put_row(
-            k, (q, qd, out.q, out.qd, tau, ext, cmd, held.remote.q), rb.mass_matrix(q),
-            (age, self.v2.push(out.qd), sat, speed_over, jl, math.sqrt(ext.dot(ext)), overrun,
-             period_s, hold))
-        return out
+        the site's own proxy (decoupled from the remote one), see ``decoupled_remote``. The
+        telemetry's ``hold`` is 1 on every tick with ``coupling`` < 1; its ``overrun`` is 0 until
+        ``mark_overrun`` says otherwise.
 
-    def _tick_lists(self, k: int, held: Held, period_s: float, overrun: bool, hold: bool,
-                    t_now_s: float | None, coupling: float) -> Remote:
-        """``tick`` for the proxy controller, on lists of floats: the same operations as the
-        generic tick, in the same order, and the same PyBullet calls in the same order (state,
-        the agent's, gravity, torque and step, mass matrix)."""
-        assert self._didi is not None
+        PyBullet is called in a fixed order (state, the agent's, gravity, torque and step, mass
+        matrix): a contact scene's agent reads the robot too."""
         t = k * self.dt
         rb = self.robot
-        q, qd = rb.state_lists()
-        q_a = np.array(q)
-        qd_a = np.array(qd)
-        # every dot product from numpy, on arrays, as the generic tick computes it
-        qd2 = float(qd_a.dot(qd_a))
-        qh, qhd = self._qh_l, self._qhd_l
-        out = Remote(self._qh_a, self._qhd_a)
+        obs, q_a, qd_a = self._observe()
+        q, qd = obs.q, obs.qd
+        ctrl, st = self.ctrl, self.state
+        out = ctrl.outgoing(st, obs)
         remote = held.remote
-        if remote is not self._rq_of:
-            self._rq_of = remote
-            self._rq_l = np.asarray(remote.q, dtype=np.float64).tolist()
-        rq = self._rq_l
-        tau, nqh, nqhd = self._didi.step_lists(qh, qhd, q, qd, qd2, rq)
-        if coupling < 1.0:
+        tau, self.state = ctrl.step(st, obs, remote)
+        hold = coupling < 1.0
+        if hold:
             c_hold = (1.0 - coupling) * self.hold_damping
             tau = [coupling * x - c_hold * v for x, v in zip(tau, qd, strict=True)]
         applied, measured = self.agent.torque(t, q_a, qd_a)
-        g = rb.gravity_list(q)
+        g = rb.gravity(q)
         gs = self._g_scale
         m_a = np.asarray(measured, dtype=np.float64)
         m_l: list[float] = m_a.tolist()
@@ -282,23 +200,22 @@ class SiteEngine:
         cmd: list[float] = []
         total: list[float] = []  # one loop for cmd and total: a comprehension each costs more
         sat = False
-        if self._lim_l is None:
+        if self._lim is None:
             for x, y, a in zip(tau, g, a_l, strict=True):
                 c = x + gs * y
                 cmd.append(c)
                 total.append(c + a)
         else:
-            for x, y, a, lo, hi in zip(tau, g, a_l, self._nlim_l, self._lim_l, strict=True):
+            for x, y, a, lo, hi in zip(tau, g, a_l, self._nlim, self._lim, strict=True):
                 c = x + gs * y
-                # np.clip(c, lo, hi); a NaN passes through and counts as saturated (NaN != NaN),
-                # as in the generic tick
+                # np.clip(c, lo, hi); a NaN passes through and counts as saturated (NaN != NaN)
                 cc = lo if c < lo else hi if c > hi else c
                 if cc != c:
                     sat = True
                 cmd.append(cc)
                 total.append(cc + a)
         for _ in range(self.substeps):
-            rb.apply_torque_list(total)
+            rb.apply_torque(total)
             rb.step()
         # external torque in the bound checks: the agent's plus the gravity-compensation error
         if self.grav_err:
@@ -307,21 +224,32 @@ class SiteEngine:
             ext_a = np.array(ext_l)
         else:
             ext_l, ext_a = m_l, m_a
+        # the checks; the held sample is used until the next tick: the proof needs
+        # age + dt <= dbar
         age = (t if t_now_s is None else t_now_s) - held.t_send_s
-        speed_over = qd2 > self._vbar2
+        speed_over = obs.qd2 > self._vbar2
         jl = False
-        for x, lo, hi in zip(q, self._lower_tol_l, self._upper_tol_l, strict=True):
+        for x, lo, hi in zip(q, self._lower_tol, self._upper_tol, strict=True):
             if x < lo or x > hi:
                 jl = True
                 break
-        self._count(sat, speed_over, jl, age)
-        M = rb.mass_matrix_flat(q)
-        v2 = self.v2.push(out.qd)
-        ext_norm = math.sqrt(ext_a.dot(ext_a))
-        # one row, laid out as in the generic tick
-        row = [*q, *qd, *qh, *qhd, *tau, *ext_l, *cmd, *rq, *M]
-        self.buf.put_row_values(
-            k, row, (age, v2, sat, speed_over, jl, ext_norm, overrun, period_s, hold))
-        self._qh_l, self._qhd_l = nqh, nqhd
-        self._qh_a, self._qhd_a = np.array(nqh), np.array(nqhd)
+        counts = self.counts
+        counts["saturated"] += sat
+        counts["speed_over"] += speed_over
+        counts["joint_limit"] += jl
+        counts["age_over_dbar"] += age + self.dt > self._age_limit
+        M = rb.mass_matrix(q)
+        v2 = self.v2.push(np.array(out.qd))
+        ext_norm = math.sqrt(ext_a.dot(ext_a))  # what np.linalg.norm computes
+        # one row: VEC_FIELDS = q, qd, qh, qhd, tau, tau_ext, tau_cmd, remote_q, then M; then
+        # SCALAR_FIELDS = age_s, V2, saturated, speed_over, joint_limit, tau_ext_norm, overrun,
+        # period_s, hold
+        self.buf.put(k, [*q, *qd, *out.q, *out.qd, *tau, *ext_l, *cmd, *remote.q,
+                         *chain.from_iterable(M)],
+                     (age, v2, sat, speed_over, jl, ext_norm, False, period_s, hold))
         return out
+
+    def mark_overrun(self, k: int, late: bool) -> None:
+        """Tick k ran past the next deadline: known only after its publish, so its telemetry
+        row is amended (it must be the last one written)."""
+        self.buf.set_last(k, "overrun", late)

@@ -276,8 +276,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             if not lockstep:
                 assert t_now is not None
                 coupling, held = guard.check(k, t_now, held)
-            out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling,
-                           hold=coupling < 1.0)
+            out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling)
             if batcher is not None:
                 batcher.add(k, k * dt, out.q, out.qd)
                 if len(batcher) >= batch_ticks:
@@ -287,7 +286,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
                                                  q=out.q, qd=out.qd))
             if pacer is not None:
-                eng.buf.cols["overrun"][eng.buf.i - 1] = pacer.done(k)
+                eng.mark_overrun(k, pacer.done(k))
             if eng.buf.full:
                 tr = eng.buf.flush()
                 if tr is not None:
