@@ -47,8 +47,9 @@ class Remote:
     __slots__ = ("q", "qd")
 
     def __init__(self, q: Vec | list[float], qd: Vec | list[float]) -> None:
-        self.q: list[float] = floats(q)
-        self.qd: list[float] = floats(qd)
+        # `floats` inlined: a controller's `outgoing` makes one Remote per tick
+        self.q: list[float] = q if type(q) is list else np.asarray(q, np.float64).tolist()
+        self.qd: list[float] = qd if type(qd) is list else np.asarray(qd, np.float64).tolist()
 
     def __repr__(self) -> str:
         return f"Remote(q={self.q}, qd={self.qd})"

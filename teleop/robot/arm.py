@@ -317,7 +317,7 @@ class Robot:
     ) -> FloatArray:
         """`M(q) qdd + C(q, qd) qd + g(q)` for the controlled joints (simulation gravity)."""
         tau = p.calculateInverseDynamics(
-            self._body, self._full(q), self._full_vel(qd), self._full_vel(qdd),
+            self._body, self._full(q), self._full(qd, vel=True), self._full(qdd, vel=True),
             physicsClientId=self._cid,
         )
         return self._ctrl(tau)
@@ -336,7 +336,7 @@ class Robot:
         """`C(q, qd) qd = ID(q, qd, 0) - g(q)`."""
         qf = self._full(q)
         cid, body, z = self._cid, self._body, self._zeros_full
-        h = p.calculateInverseDynamics(body, qf, self._full_vel(qd), z, physicsClientId=cid)
+        h = p.calculateInverseDynamics(body, qf, self._full(qd, vel=True), z, physicsClientId=cid)
         g = p.calculateInverseDynamics(body, qf, z, z, physicsClientId=cid)
         return self._ctrl(h) - self._ctrl(g)
 
@@ -426,23 +426,16 @@ class Robot:
             raise ValueError(f"{what} must have shape ({self._n},), got {a.shape}")
         return a
 
-    def _full(self, q: Joints) -> list[float]:
-        """Controlled joint positions -> all movable DOFs (locked ones at their lock position),
-        as a list: PyBullet gets plain lists (FACTS.md). A list (the engine's own state) is
-        taken as it is; anything else is converted, its shape checked."""
-        return self._pad(q, self._full_template)
-
-    def _full_vel(self, qd: Joints) -> list[float]:
-        """Controlled joint velocities / accelerations -> all DOFs (locked ones at 0)."""
-        return self._pad(qd, self._zeros_full)
-
-    def _pad(self, v: Joints, template: list[float]) -> list[float]:
+    def _full(self, v: Joints, vel: bool = False) -> list[float]:
+        """Controlled joint positions -> all movable DOFs, locked ones at their lock position (at
+        0 for velocities, ``vel``), as a list: PyBullet gets plain lists (FACTS.md). A list (the
+        engine's own state) is taken as it is; anything else is converted, its shape checked."""
         x: list[float] = v if type(v) is list else self._vec(v, "joint vector").tolist()
         if len(x) != self._n:
             raise ValueError(f"expected {self._n} joint values, got {len(x)}")
         if not self._padded:
             return x
-        full = template.copy()
+        full = (self._zeros_full if vel else self._full_template).copy()
         for i, j in enumerate(self._ctrl_pos):
             full[j] = x[i]
         return full

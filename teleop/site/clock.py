@@ -77,11 +77,6 @@ class Pacer:
         self.last_start_ns: int | None = None
         lower_timer_slack()
 
-    @property
-    def spin_ns(self) -> int:
-        """The spin before the next deadline (ns)."""
-        return self.spin.ns
-
     def deadline_ns(self, k: int) -> int:
         return self.t0_ns + k * self.dt_ns
 

@@ -39,6 +39,7 @@ from teleop.plan import Plan
 from teleop.robot.arm import Robot
 from teleop.site.clock import Pacer, lockstep_spin_s
 from teleop.site.engine import Agent, ReleaseBuffer, SiteEngine
+from teleop.site.safehold import SafeHold
 
 TELE_BATCH = 100  # ticks per telemetry batch
 START_TIMEOUT_S = 60.0  # waiting for the middleman's start
@@ -190,7 +191,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     # than the wait costs time (bench/README.md).
     batcher = wire.SampleBatcher(run=run, token=tok, src=role, n=n) if lockstep else None
     batch_ticks = max(1, start.min_ticks.get(_direction_out(role), 1))
-    guard = SafeHold(plan, opts, eng, watch, peer_keys)
+    guard = SafeHold(plan, eng, watch, peer_keys, lambda m: log(opts, m))
     tl = timeline(role)  # lockstep critical path, for bench/lockstep_timeline.py (off by default)
     spin_s = lockstep_spin_s() if lockstep else 0.0
 
@@ -361,52 +362,6 @@ class StopSignal:
                 if isinstance(m, wire.Stop):
                     self._reason = m.reason or "stop"
         return self._reason
-
-
-class SafeHold:
-    """Wall clock: decouple and damp the robot when the link goes quiet, re-couple smoothly.
-
-    The peer counts as lost when the remote sample in use is older than ``run.peer_timeout_s``
-    or when the middleman's or the other site's liveliness token is gone. Then the site's proxy
-    is decoupled from the remote one (its remote input is its own position) and the robot is
-    damped to rest. When samples flow again the controller's torque is ramped back in over
-    ``run.recouple_s``: the proxy state is continuous, so re-coupling makes no torque jump.
-    """
-
-    def __init__(self, plan: Plan, opts: SiteOptions, eng: SiteEngine, watch: link.PeerWatch,
-                 peer_keys: list[str]) -> None:
-        run = plan.scenario.s.run
-        self.timeout = run.peer_timeout_s
-        self.ramp_ticks = max(1, round(run.recouple_s / plan.dt_s))
-        self.opts, self.eng, self.watch, self.peer_keys = opts, eng, watch, peer_keys
-        self.holding = False
-        self.since = 0
-        self.recovered_at: int | None = None
-        self.events: list[dict[str, Any]] = []
-        self.ticks = 0
-
-    def check(self, k: int, t_now: float, held: Any) -> tuple[float, Any]:
-        age = t_now - held.t_send_s
-        lost = [key.rsplit("/", 1)[-1] for key in self.peer_keys if key in self.watch.lost]
-        ok = age <= self.timeout and not lost
-        if not ok and not self.holding:
-            why = f"lost {', '.join(lost)}" if lost else f"remote sample {age:.3f} s old"
-            log(self.opts, f"safe hold at tick {k}: {why}")
-            self.events.append({"tick": k, "event": "hold", "reason": why})
-            self.holding, self.since, self.recovered_at = True, k, None
-        elif ok and self.holding:
-            log(self.opts, f"re-coupled at tick {k} after {(k - self.since) * self.eng.dt:.3f} s")
-            self.events.append({"tick": k, "event": "recouple"})
-            self.holding, self.recovered_at = False, k
-        if self.holding:
-            self.ticks += 1
-            return 0.0, self.eng.decoupled_remote(held)
-        if self.recovered_at is not None:
-            c = (k - self.recovered_at) / self.ramp_ticks
-            if c < 1.0:
-                return c, held
-            self.recovered_at = None
-        return 1.0, held
 
 
 __all__ = ["SiteOptions", "run_site", "TeleopError"]
