@@ -111,23 +111,28 @@ class Didi:
         return tau, ProxyState(nqh, nqhd)
 
 
-class DidiDirect:
-    """Eq. 7 and 10: DIDI without proxies, robots coupled directly (Theorem 1, no delay)."""
+class _RobotCoupled:
+    """A controller without state that sends its robot's position and velocity."""
 
-    kind = "didi-direct"
     sends = "robot"
-
-    def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
-        sg = g.site(site)
-        self.sigma = g.sigma
-        self._sigma_c = self.sigma * c
-        self._joints = _cols(sg.K0, sg.P, sg.D)
 
     def initial_state(self, q0: Vec) -> None:
         return None
 
     def outgoing(self, state: None, obs: Observation) -> Remote:
         return Remote(obs.q, obs.qd)
+
+
+class DidiDirect(_RobotCoupled):
+    """Eq. 7 and 10: DIDI without proxies, robots coupled directly (Theorem 1, no delay)."""
+
+    kind = "didi-direct"
+
+    def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
+        sg = g.site(site)
+        self.sigma = g.sigma
+        self._sigma_c = self.sigma * c
+        self._joints = _cols(sg.K0, sg.P, sg.D)
 
     def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
         sig = self.sigma
@@ -139,42 +144,28 @@ class DidiDirect:
         return tau, None
 
 
-class PD:
+class PD(_RobotCoupled):
     """P+d (Nuno et al. 2008): tau_i = -P (q_i - q_jd) - D_i q_i'."""
 
     kind = "p+d"
-    sends = "robot"
 
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
         self._joints = _cols(sg.P, sg.D)
-
-    def initial_state(self, q0: Vec) -> None:
-        return None
-
-    def outgoing(self, state: None, obs: Observation) -> Remote:
-        return Remote(obs.q, obs.qd)
 
     def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
         return [-p * (x - r) - d * v for (p, d), x, v, r in
                 zip(self._joints, obs.q, obs.qd, remote.q, strict=True)], None
 
 
-class PDD:
+class PDD(_RobotCoupled):
     """PD+d (Lee and Spong 2006): -K_v (q_i' - q_jd') - (K_p + P_eps)(q_i - q_jd) - D_i q_i'."""
 
     kind = "pd+d"
-    sends = "robot"
 
     def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
         sg = g.site(site)
         self._joints = _cols(sg.K_v, sg.K_p + sg.P_eps, sg.D)
-
-    def initial_state(self, q0: Vec) -> None:
-        return None
-
-    def outgoing(self, state: None, obs: Observation) -> Remote:
-        return Remote(obs.q, obs.qd)
 
     def step(self, state: None, obs: Observation, remote: Remote) -> tuple[list[float], None]:
         return [-kv * (v - rv) - kp * (x - r) - d * v for (kv, kp, d), x, v, r, rv in

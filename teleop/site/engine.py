@@ -6,6 +6,11 @@ step physics, write a telemetry row, and return the sample to publish (stamped t
 controller used). The single-process loop runs two engines with an ideal delay line; a site
 process runs one engine with a Zenoh link. Same code, so the bare baseline of the benchmarks and
 the distributed run compute the same trajectory.
+
+One tick for every controller, on lists of Python floats (as the controllers compute, see
+``teleop.control.base``): for n = 2..7 that costs a fraction of numpy's calls on tiny arrays. The
+reductions (``||q'||^2``, ``|tau_ext|``, V2) are numpy's dot products, whose summation order the
+pinned trajectories have; the agent gets arrays.
 """
 
 from __future__ import annotations
