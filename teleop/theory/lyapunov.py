@@ -32,17 +32,8 @@ def v2_weights(dbar_s: float, gamma: float, dt_s: float) -> Arr:
     return np.asarray((dbar_s - age) * np.exp(-gamma * age) * dt_s, float)
 
 
-def v2_series(qhd: Arr, Q: Arr, weights: Arr) -> Arr:
-    """V2_i at every tick from the proxy velocities of one site (history before t=0 at rest)."""
-    w = np.einsum("kj,kj->k", qhd * Q, qhd)
-    if len(weights) == 0:
-        return np.zeros(len(w))
-    full = np.convolve(w, weights)[: len(w)]
-    return np.asarray(full, float)
-
-
 class V2Accumulator:
-    """The same V2_i, one tick at a time, for a site's own telemetry.
+    """V2_i with the weights of ``v2_weights``, one tick at a time, for a site's own telemetry.
 
     The window of the last ``L`` values is kept twice in a ring of length ``2 L`` (each value
     written at ``h`` and ``h + L``), so the window oldest-first is always the contiguous slice
