@@ -32,6 +32,11 @@ D = 1.0 * 0.5**2 + 0.05  # 0.3
 Q_LIM = 3.0
 
 
+def M_of(r: Robot) -> Callable[[np.ndarray], np.ndarray]:
+    """The robot's mass matrix as the theory takes it: an array (the robot gives rows)."""
+    return lambda q: np.array(r.mass_matrix(q))
+
+
 def M_closed(q: np.ndarray) -> np.ndarray:
     c2 = np.cos(q[1])
     return np.array([[A + 2 * B * c2, D + B * c2], [D + B * c2, D]])
@@ -77,7 +82,7 @@ def exact_planar2() -> tuple[float, float, float]:
 @pytest.fixture(scope="module")
 def planar_constants() -> RobotConstants:
     with Robot("planar2", gravity=False) as r:
-        return estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper)
+        return estimate_constants(M_of(r), r.joint_lower, r.joint_upper)
 
 
 # -- pure helpers ---------------------------------------------------------------------------------
@@ -161,8 +166,8 @@ def test_planar2_raw_constants_match_closed_form(planar_constants: RobotConstant
 
 def test_refinement_is_needed_for_the_exact_extremes() -> None:
     with Robot("planar2", gravity=False) as r:
-        k = estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper, n_samples=50, refine=0)
-        k_ref = estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper, n_samples=50)
+        k = estimate_constants(M_of(r), r.joint_lower, r.joint_upper, n_samples=50, refine=0)
+        k_ref = estimate_constants(M_of(r), r.joint_lower, r.joint_upper, n_samples=50)
     lam1, lam2, c = exact_planar2()
     # 50 samples alone stay visibly inside; the refinement closes the gap.
     assert k.raw_lambda1 > lam1 * (1 + 1e-5) or k.raw_c < c * (1 - 1e-5)
@@ -183,8 +188,8 @@ def test_margin_is_applied_outward(planar_constants: RobotConstants) -> None:
 
 def test_estimate_is_deterministic_per_seed() -> None:
     with Robot("planar2", gravity=False) as r:
-        a = estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper, n_samples=100, seed=3)
-        b = estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper, n_samples=100, seed=3)
+        a = estimate_constants(M_of(r), r.joint_lower, r.joint_upper, n_samples=100, seed=3)
+        b = estimate_constants(M_of(r), r.joint_lower, r.joint_upper, n_samples=100, seed=3)
     assert a == b
 
 
@@ -192,7 +197,7 @@ def test_estimate_is_deterministic_per_seed() -> None:
 def test_iiwa_constants_in_reported_range() -> None:
     """FACTS.md: lambda_min ~8.9e-4, lambda_max ~3.86, c ~2.24 (raw, sampled)."""
     with Robot("kuka_iiwa", gravity=False) as r:
-        k = estimate_constants(r.mass_matrix, r.joint_lower, r.joint_upper)
+        k = estimate_constants(M_of(r), r.joint_lower, r.joint_upper)
     assert 8.5e-4 < k.raw_lambda1 < 9.3e-4
     assert 3.80 < k.raw_lambda2 < 3.95
     assert 2.20 < k.raw_c < 2.35
