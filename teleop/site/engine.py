@@ -186,10 +186,8 @@ class SiteEngine:
         matrix): a contact scene's agent reads the robot too."""
         t = k * self.dt
         rb = self.robot
-        q, qd = rb.state()  # `_observe`, inlined
-        q_a = np.array(q)
-        qd_a = np.array(qd)
-        obs = Observation(q, qd, float(qd_a.dot(qd_a)))
+        obs, q_a, qd_a = self._observe()
+        q, qd = obs.q, obs.qd
         ctrl, st = self.ctrl, self.state
         out = ctrl.outgoing(st, obs)
         remote = held.remote
