@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from teleop.cli import run as run_cli
-from teleop.net.link import free_port, open_session, wait_ready_file
+from teleop.lifecycle import wait_ready_file
+from teleop.net.link import free_port, open_session
 from teleop.observe.collect import Collector
 from teleop.observe.telemetry import JointView, SiteTrace
 
@@ -111,7 +112,7 @@ class RunResult:
 
 def _namespace(scenario: str, extra: list[str]) -> argparse.Namespace:
     """The `teleop run` arguments as the launcher parses them (its defaults included)."""
-    from teleop.cli.main import _Parser
+    from teleop.flags import Parser as _Parser
 
     p = _Parser(prog="bench")
     sub = p.add_subparsers(dest="cmd")

@@ -190,8 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     if a.role == "receiver":
         return receiver(a)
 
+    from teleop.lifecycle import wait_ready_file
     from teleop.net import link, wire
-    from teleop.net.link import free_port, wait_ready_file
+    from teleop.net.link import free_port
 
     print_machine("transport overhead: middleman (0 added delay) vs a direct Zenoh pair")
     run_id = f"t{int(time.time())}-{secrets.token_hex(3)}"

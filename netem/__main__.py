@@ -13,14 +13,16 @@ import logging
 import sys
 
 from netem.middleman import run_middleman
-from teleop.cli.run import (
+from teleop.errors import TeleopError
+from teleop.flags import (
+    Parser,
     add_network_args,
     add_scenario_args,
     apply_zenoh_config,
     overrides_of,
     token_of,
 )
-from teleop.errors import TeleopError
+from teleop.lifecycle import EXIT_INT, install_signal_handlers
 from teleop.net import link
 from teleop.scenario import load_scenario
 
@@ -28,9 +30,7 @@ log = logging.getLogger("netem")
 
 
 def main(argv: list[str] | None = None) -> int:
-    from teleop.cli.main import _Parser
-
-    ap = _Parser(prog="python -m netem", description="the netem-style middleman")
+    ap = Parser(prog="python -m netem", description="the netem-style middleman")
     add_scenario_args(ap)
     add_network_args(ap, listen_default="tcp/127.0.0.1:7447")
     ap.add_argument("--observers", type=int, default=0,
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="netem %(levelname)s %(message)s", stream=sys.stderr)
-    stop = link.install_signal_handlers()
+    stop = install_signal_handlers()
     try:
         apply_zenoh_config(args)
         ls = load_scenario(args.scenario, overrides_of(args))
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"netem: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INT
 
 
 if __name__ == "__main__":

@@ -49,7 +49,8 @@ import numpy as np
 
 from netem.models import Channel, direction_seed, ticks
 from teleop.errors import ConfigError, PeerLost
-from teleop.net import link, wire
+from teleop.lifecycle import write_ready_file
+from teleop.net import clocksync, link, wire
 from teleop.net.netconfig import ChannelSpec
 from teleop.net.roles import DIRECTIONS, Direction
 from teleop.net.timeline import Timeline, timeline
@@ -517,7 +518,7 @@ class _Middleman:
         self.ctl_hello = self._own(link.Mailbox(session, keys.hello_any, wakeup=self.wakeup))
         self.ctl_stop = self._own(link.Mailbox(session, keys.stop, wakeup=self.wakeup))
         self.peers = self._own(link.PeerWatch(session, keys.alive_any, wakeup=self.wakeup))
-        self.sync = self._own(link.SyncServer(session, keys, run=run_id, token=token))
+        self.sync = self._own(clocksync.SyncServer(session, keys, run=run_id, token=token))
         self.pub_start = self._own(
             link.Publisher(session, keys.start, priority=link.PRIORITY_CONTROL)
         )
@@ -586,7 +587,7 @@ class _Middleman:
         batch_period_s: float,
     ) -> int:
         if ready_file is not None:
-            link.write_ready_file(
+            write_ready_file(
                 ready_file,
                 {
                     "pid": os.getpid(),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from slave_site.scenes import make_scene
-from teleop.cli.run import site_main
+from teleop.site.main import site_main
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,8 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if __name__ == "__main__":  # run as a child: make the project importable
     sys.path.insert(0, str(ROOT))
 
+from teleop import lifecycle  # noqa: E402
 from teleop.errors import ConfigError  # noqa: E402
-from teleop.net import link, wire  # noqa: E402
+from teleop.net import clocksync, link, wire  # noqa: E402
 
 RUN = "linktest"
 TOKEN = "t0k"
@@ -36,14 +37,14 @@ N_DOF = 7
 
 def child_sub(ready: str, result: str, n: int) -> int:
     keys = link.Keys(RUN)
-    stop = link.install_signal_handlers()
+    stop = lifecycle.install_signal_handlers()
     with link.open_session(["tcp/127.0.0.1:0"], [], mode="peer") as ses:
         mb = link.Mailbox(ses, keys.m2s_tx, maxlen=None)
         tok = link.Token(ses, keys.alive("slave"))
         inbox = wire.Inbox(run=RUN, token=TOKEN, n=N_DOF, src="master")
         seqs: list[int] = []
         try:
-            link.write_ready_file(ready, {"endpoints": link.bound_endpoints(ses)})
+            lifecycle.write_ready_file(ready, {"endpoints": link.bound_endpoints(ses)})
             deadline = time.monotonic() + 30.0
             while len(seqs) < n and time.monotonic() < deadline and not stop.is_set():
                 buf = mb.get(0.5)
@@ -87,12 +88,12 @@ def child_pub(endpoint: str, n: int) -> int:
 def child_idle(ready: str) -> int:
     """Declare a callback subscriber and a queryable, then wait for SIGTERM (exit must not hang)."""
     keys = link.Keys(RUN)
-    stop = link.install_signal_handlers()
+    stop = lifecycle.install_signal_handlers()
     with link.open_session(["tcp/127.0.0.1:0"], [], mode="router") as ses:
         mb = link.Mailbox(ses, keys.m2s_tx)
-        sync = link.SyncServer(ses, keys, run=RUN, token=TOKEN)
+        sync = clocksync.SyncServer(ses, keys, run=RUN, token=TOKEN)
         try:
-            link.write_ready_file(ready, {"pid": os.getpid()})
+            lifecycle.write_ready_file(ready, {"pid": os.getpid()})
             stop.wait(30.0)
         finally:
             sync.close()
@@ -135,7 +136,7 @@ def test_two_processes_all_samples_in_order(tmp_path: Path) -> None:
     sub = spawn("sub", str(ready), str(result), str(n))
     pub: subprocess.Popen[bytes] | None = None
     try:
-        info = link.wait_ready_file(ready, 20.0, alive=sub)
+        info = lifecycle.wait_ready_file(ready, 20.0, alive=sub)
         (endpoint,) = info["endpoints"]
         assert endpoint.startswith("tcp/127.0.0.1:") and not endpoint.endswith(":0")
         pub = spawn("pub", endpoint, str(n))
@@ -152,7 +153,7 @@ def test_sigterm_exits_cleanly_with_callbacks_declared(tmp_path: Path) -> None:
     ready = tmp_path / "idle.ready"
     p = spawn("idle", str(ready))
     try:
-        link.wait_ready_file(ready, 20.0, alive=p)
+        lifecycle.wait_ready_file(ready, 20.0, alive=p)
         p.send_signal(signal.SIGTERM)
         assert p.wait(10.0) == 0
     finally:
@@ -164,7 +165,7 @@ def test_helpers_in_one_process() -> None:
     with link.open_session(["tcp/127.0.0.1:0"], [], mode="router") as hub:
         eps = link.bound_endpoints(hub)
         assert len(eps) == 1 and not eps[0].endswith(":0")
-        sync = link.SyncServer(hub, keys, run=RUN, token=TOKEN)
+        sync = clocksync.SyncServer(hub, keys, run=RUN, token=TOKEN)
         watch = link.PeerWatch(hub, keys.alive_any)
         try:
             with (
@@ -187,7 +188,7 @@ def test_helpers_in_one_process() -> None:
                     assert wake.is_set()
                     assert mb.drain() == [b"\x02", b"\x03", b"\x04"]  # bounded: oldest dropped
                     assert mb.dropped == 2
-                off = link.measure_clock_offset(a, keys, run=RUN, token=TOKEN, n=4)
+                off = clocksync.measure_clock_offset(a, keys, run=RUN, token=TOKEN, n=4)
                 assert abs(off.offset_ns) < 5_000_000  # one host: one monotonic clock
                 assert sync.served >= 1
                 # close() is idempotent and wakes a blocked waiter
@@ -206,7 +207,7 @@ def test_helpers_in_one_process() -> None:
             watch.close()
             sync.close()
     with pytest.raises(TimeoutError), link.open_session([], [], mode="peer") as lonely:
-        link.measure_clock_offset(lonely, keys, run=RUN, token=TOKEN, n=1, timeout_s=0.2)
+        clocksync.measure_clock_offset(lonely, keys, run=RUN, token=TOKEN, n=1, timeout_s=0.2)
 
 
 def test_keys() -> None:

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from netem.models import Channel, direction_seed, ticks
+from teleop import lifecycle
 from teleop.net import link, wire
 from teleop.net.netconfig import NetworkConfig
 from teleop.net.roles import DIRECTIONS
@@ -70,7 +71,7 @@ def middleman(
     ]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE)
     try:
-        info = link.wait_ready_file(ready, 20.0, alive=proc)
+        info = lifecycle.wait_ready_file(ready, 20.0, alive=proc)
         yield proc, info["endpoints"]
     finally:
         if proc.poll() is None:

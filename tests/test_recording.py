@@ -344,8 +344,8 @@ def test_recorder_embeds_a_blueprint_file(tmp_path: Path) -> None:
 
 
 def _cli(*argv: str) -> tuple[int, str]:
-    from teleop.cli.main import _Parser
     from teleop.cli.replay import register
+    from teleop.flags import Parser as _Parser
 
     p = _Parser(prog="teleop")
     register(p.add_subparsers(dest="cmd", required=True, parser_class=_Parser))

@@ -154,7 +154,7 @@ def _urdf_for_scenario(spec: str) -> str:
 
 
 def cmd_design(a: argparse.Namespace) -> int:
-    from teleop.cli.main import certificate_report, print_certificate
+    from teleop.cli.certify import certificate_report, print_certificate
     from teleop.plan import make_plan
     from teleop.robot.constants import constants_for
     from teleop.scenario import parse_scenario

@@ -1,4 +1,6 @@
 """``teleop``: the command line. Thin: each subcommand parses, calls a library function, prints.
+One module per command (``teleop/cli/<command>.py``, each with its ``register``); this one
+assembles the parser and turns errors into exit codes.
 
 Exit codes: 0 ok, 1 a verdict failed (certify, design), 2 a bad scenario or command line,
 3 a peer lost or a process crashed, 130 interrupted.
@@ -7,137 +9,25 @@ Exit codes: 0 ok, 1 a verdict failed (certify, design), 2 a bad scenario or comm
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from teleop import __version__
+from teleop.cli import certify, forward, watch
 from teleop.errors import TeleopError
+from teleop.flags import Parser
+from teleop.lifecycle import EXIT_INT
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> Any:  # exit 2 with one line, like a bad scenario
-        self.print_usage(sys.stderr)
-        print(f"teleop: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
-def _fmt(x: Any) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return "yes" if x else "NO"
-    if isinstance(x, float):
-        if not math.isfinite(x):
-            return str(x)
-        return f"{x:.6g}"
-    return str(x)
-
-
-# --------------------------------------------------------------------------------------------
-# certify
-# --------------------------------------------------------------------------------------------
-
-def cmd_certify(a: argparse.Namespace) -> int:
-    from teleop.plan import make_plan
-    from teleop.scenario import load_scenario
-
-    plan = make_plan(load_scenario(a.scenario))
-    d = certificate_report(plan)
-    if a.json:
-        print(json.dumps(d, indent=2))
-    else:
-        print_certificate(plan, d)
-    return 0 if (d["feasible"] or d["theorem"] == "none") and d["sampled_ok"] else 1
-
-
-def certificate_report(plan: Any) -> dict[str, Any]:
-    d: dict[str, Any] = plan.cert.to_dict()
-    d["robot"] = {s: plan.constants[s].to_dict() for s in ("master", "slave")}
-    d["robot"]["urdf"] = plan.robot.urdf_path
-    d["robot"]["n"] = plan.n
-    d["dbar"] = {"master_to_slave": plan.dbar["master"], "slave_to_master": plan.dbar["slave"]}
-    d["controller"] = plan.gains.type
-    d["control_rate_hz"] = plan.scenario.s.run.control_rate_hz
-    return d
-
-
-def print_certificate(plan: Any, d: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console()
-    cert = plan.cert
-    con.print(f"[bold]{plan.scenario.name}[/]: {d['controller']} on {plan.robot.name} "
-              f"(n={plan.n}), dbar m->s {plan.dbar['master']:.4g} s, s->m "
-              f"{plan.dbar['slave']:.4g} s, {d['control_rate_hz']:.6g} Hz")
-    rt = Table(title="robot constants (after margin)")
-    for col in ("site", "lambda1", "lambda2", "c", "margin", "samples"):
-        rt.add_column(col)
-    for s in ("master", "slave"):
-        k = plan.constants[s]
-        rt.add_row(s, _fmt(k.lambda1), _fmt(k.lambda2), _fmt(k.c), _fmt(k.margin),
-                   str(k.n_samples))
-    con.print(rt)
-    if cert.conditions:
-        t = Table(title=f"Theorem {cert.theorem} conditions (margin = min eig of lhs - rhs)")
-        for col in ("condition", "equation", "margin", "holds", "paper as printed", "holds"):
-            t.add_column(col)
-        for name, c in cert.conditions.items():
-            cp = cert.conditions_paper.get(name)
-            t.add_row(name, c.equation, _fmt(c.margin),
-                      "yes" if c.holds else "[red]NO[/]",
-                      _fmt(cp.margin) if cp else "-",
-                      ("yes" if cp.holds else "[red]NO[/]") if cp else "-")
-        con.print(t)
-    st = Table(title="sets and rates")
-    for col in ("quantity", "corrected", "paper as printed"):
-        st.add_column(col)
-    for name, a, b in (("delta", d["delta"], d["delta_paper"]),
-                       ("kappa", d["kappa"], d["kappa_paper"]),
-                       ("omega", d["omega"], d["omega"]), ("p'", d["p_prime"], d["p_prime"]),
-                       ("V0", d["V0"], d["V0"]), ("r_I [rad]", d["r_I"], d["r_I_paper"]),
-                       ("r_A [rad]", d["r_A"], d["r_A_paper"])):
-        st.add_row(name, _fmt(a), _fmt(b))
-    con.print(st)
-    sm = Table(title="sampled loop (semi-implicit Euler, THEORY.md): value < 2")
-    for col in ("site", "b [N m s]", "k [N m]", "lambda1", "qdot_max", "value", "ok"):
-        sm.add_column(col)
-    for s, c in cert.sampled.items():
-        sm.add_row(s, _fmt(c.damping), _fmt(c.stiffness), _fmt(c.mass), _fmt(c.qdot_max),
-                   _fmt(c.value), "yes" if c.ok else "[red]NO[/]")
-    con.print(sm)
-    for note in cert.notes:
-        con.print(f"note: {note}")
-    if cert.theorem != "none":
-        failing = [f"{k} by {-c.margin:.3g}" for k, c in cert.conditions.items() if not c.holds]
-        if cert.kappa <= 0:
-            failing.append(f"delta = {cert.delta:.3g} (Ptil not positive definite)")
-        verdict = "[green]FEASIBLE[/]" if cert.feasible else "[red]INFEASIBLE[/]: " + ", ".join(
-            failing)
-        con.print(f"Theorem {cert.theorem}: {verdict}")
-        con.print("paper's conditions as printed: "
-                  + ("accept" if cert.feasible_paper else "reject"))
-    bad = [s for s, c in cert.sampled.items() if not c.ok]
-    con.print("sampled loop: " + ("[green]stable[/]" if not bad else
-                                  "[red]UNSTABLE[/] at " + ", ".join(bad)))
-
-
-# --------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="teleop", description=__doc__.splitlines()[0] if __doc__ else None)
+    p = Parser(prog="teleop", description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--version", action="version", version=f"teleop {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
-
-    c = sub.add_parser("certify", help="check Theorem 2 (or 1) and the sampled loop")
-    c.add_argument("scenario")
-    c.add_argument("--json", action="store_true")
-    c.set_defaults(fn=cmd_certify)
-
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=Parser)
+    certify.register(sub)
     _register_extra(sub)
+    watch.register(sub)
+    forward.register(sub)
     return p
 
 
@@ -167,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return e.exit_code
     except KeyboardInterrupt:
         print("teleop: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INT
 
 
 def entry() -> None:

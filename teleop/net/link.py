@@ -1,4 +1,4 @@
-"""Zenoh plumbing: sessions, key expressions, publishers, mailboxes, liveliness, clock sync.
+"""Zenoh plumbing: sessions, key expressions, publishers, mailboxes, liveliness.
 
 The only module of the shared package that imports zenoh. Topology (FACTS): a star around the
 middleman. The middleman opens its session in `router` mode and listens; every other process
@@ -12,6 +12,9 @@ reads the actual port back from the session's admin space.
 Shutdown rules this module follows (FACTS): every subscriber, queryable and token is undeclared
 by its owner's `close()` (idempotent, never raises), sessions are closed by `open_session`'s
 context manager, and processes are spawned, never forked after `zenoh.open`.
+
+Clock synchronisation over these sessions is `teleop.net.clocksync`; stop signals and ready
+files, which every process needs whatever its transport, are `teleop.lifecycle`.
 """
 
 from __future__ import annotations
@@ -20,21 +23,17 @@ import contextlib
 import json
 import os
 import re
-import signal
 import socket
 import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from types import FrameType
 from typing import Any, Final, Literal
 
 import zenoh
 
 from teleop.errors import ConfigError
-from teleop.net import wire
 
 Mode = Literal["peer", "client", "router"]
 PriorityName = Literal[
@@ -317,7 +316,6 @@ class Publisher:
         self.close()
 
 
-
 class BackgroundPublisher:
     """A `Publisher` whose `put` only queues: a thread of its own publishes, in order.
 
@@ -589,136 +587,3 @@ class PeerWatch:
             self._cond.notify_all()
         with contextlib.suppress(Exception):
             self._sub.undeclare()
-
-
-# ------------------------------------------------------------------------------------------------
-# clock sync (ctl/sync)
-
-
-class SyncServer:
-    """Answers clock-sync pings on `Keys.sync` with this host's `time.monotonic_ns()`."""
-
-    def __init__(self, session: Any, keys: Keys, *, run: str, token: str) -> None:
-        self._key = keys.sync
-        self._run = run
-        self._token = token
-        self._closed = False
-        self.served = 0
-        self._q: Any = session.declare_queryable(keys.sync, self._on_query)
-
-    def _on_query(self, query: Any) -> None:
-        t_server = time.monotonic_ns()
-        payload = query.payload
-        msg = wire.decode_control(
-            b"" if payload is None else payload.to_bytes(), run=self._run, token=self._token
-        )
-        if not isinstance(msg, wire.Ping):
-            return
-        with contextlib.suppress(Exception):
-            query.reply(
-                self._key,
-                wire.encode_pong(
-                    run=self._run,
-                    token=self._token,
-                    t_client_ns=msg.t_client_ns,
-                    t_server_ns=t_server,
-                ),
-            )
-            self.served += 1
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(Exception):
-            self._q.undeclare()
-
-
-@dataclass(frozen=True)
-class ClockOffset:
-    """`server_ns ~= client_ns + offset_ns`, from the exchange with the smallest round trip."""
-
-    offset_ns: int
-    rtt_ns: int
-    samples: int
-
-
-def measure_clock_offset(
-    session: Any, keys: Keys, *, run: str, token: str, n: int = 16, timeout_s: float = 1.0
-) -> ClockOffset:
-    """Ping the SyncServer `n` times; raise TimeoutError if no pong came back at all."""
-    best: tuple[int, int] | None = None
-    got = 0
-    for _ in range(n):
-        t1 = time.monotonic_ns()
-        ping = wire.encode_ping(run=run, token=token, t_client_ns=t1)
-        for reply in session.get(keys.sync, payload=ping, timeout=timeout_s):
-            t2 = time.monotonic_ns()
-            ok = reply.ok
-            if ok is None:
-                continue
-            msg = wire.decode_control(ok.payload.to_bytes(), run=run, token=token)
-            if not isinstance(msg, wire.Pong) or msg.t_client_ns != t1:
-                continue
-            got += 1
-            rtt = t2 - t1
-            offset = msg.t_server_ns - (t1 + t2) // 2
-            if best is None or rtt < best[0]:
-                best = (rtt, offset)
-    if best is None:
-        raise TimeoutError(f"no clock-sync reply on {keys.sync} within {timeout_s} s")
-    return ClockOffset(offset_ns=best[1], rtt_ns=best[0], samples=got)
-
-
-# ------------------------------------------------------------------------------------------------
-# process plumbing
-
-
-def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
-    """Turn SIGTERM and SIGINT into a stop flag (call from the main thread).
-
-    The first signal sets the returned Event; loops poll it and exit cleanly (closing Zenoh).
-    A second signal raises KeyboardInterrupt when `second_raises`, for a loop that does not poll.
-    """
-    stop = threading.Event()
-
-    def handler(signum: int, _frame: FrameType | None) -> None:
-        if stop.is_set() and second_raises:
-            raise KeyboardInterrupt(f"signal {signum}")
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-    return stop
-
-
-def write_ready_file(path: str | os.PathLike[str], info: dict[str, Any]) -> None:
-    """Atomically write `info` as JSON (readers never see a half-written file)."""
-    p = Path(path)
-    tmp = p.with_name(p.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(info))
-    os.replace(tmp, p)
-
-
-def wait_ready_file(
-    path: str | os.PathLike[str],
-    timeout_s: float,
-    *,
-    alive: Any = None,
-    poll_s: float = 0.01,
-) -> dict[str, Any]:
-    """Wait for a ready file written by `write_ready_file`; raise TimeoutError when it does not
-    come, or RuntimeError when `alive` (e.g. a `subprocess.Popen`) has exited meanwhile."""
-    p = Path(path)
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if p.exists():
-            with contextlib.suppress(ValueError, OSError):
-                data = json.loads(p.read_text())
-                if isinstance(data, dict):
-                    return data
-        if alive is not None and alive.poll() is not None:
-            raise RuntimeError(f"process exited with {alive.returncode} before {p} appeared")
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{p} did not appear within {timeout_s} s")
-        time.sleep(poll_s)

@@ -31,7 +31,9 @@ import numpy as np
 
 from teleop.control.base import Remote
 from teleop.errors import PeerLost, TeleopError
+from teleop.lifecycle import write_ready_file
 from teleop.net import link, wire
+from teleop.net.clocksync import ClockOffset, measure_clock_offset
 from teleop.net.roles import Site, other
 from teleop.net.timeline import timeline
 from teleop.observe.telemetry import encode_tele
@@ -112,7 +114,7 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             token = link.Token(ses, keys.alive(role))
             closers.append(token)
             if opts.ready_file:
-                link.write_ready_file(opts.ready_file, {"role": role, "pid": os.getpid()})
+                write_ready_file(opts.ready_file, {"role": role, "pid": os.getpid()})
             # clock sync before the hello: the start (t0) comes only ~0.2 s ahead
             offset = _clock_offset(opts, ses, keys)
             start = _wait_start(opts, hello, ctl, stopbox, stop)
@@ -149,21 +151,21 @@ def _wait_start(opts: SiteOptions, hello: link.Publisher, ctl: link.Mailbox,
                    f"(is `teleop netem` running and reachable at {opts.connect or opts.listen}?)")
 
 
-def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> link.ClockOffset:
+def _clock_offset(opts: SiteOptions, ses: Any, keys: link.Keys) -> ClockOffset:
     """Offset of the middleman's monotonic clock from ours (0 on one host, measured anyway);
     its uncertainty is half the best round trip."""
     try:
-        off = link.measure_clock_offset(ses, keys, run=opts.run_id, token=opts.token, n=8)
+        off = measure_clock_offset(ses, keys, run=opts.run_id, token=opts.token, n=8)
     except TimeoutError:
         log(opts, "clock sync: no reply; assuming a shared clock (same host)")
-        return link.ClockOffset(offset_ns=0, rtt_ns=-1, samples=0)
+        return ClockOffset(offset_ns=0, rtt_ns=-1, samples=0)
     log(opts, f"clock offset to the middleman {off.offset_ns / 1e6:+.3f} ms "
               f"(+- {off.rtt_ns / 2e6:.3f} ms, best of {off.samples} round trips)")
     return off
 
 
 def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.Start,
-          offset: link.ClockOffset, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
+          offset: ClockOffset, rx: link.Mailbox, stopbox: StopSignal, watch: link.PeerWatch,
           tx: link.Publisher, tele: link.BackgroundPublisher, stop: threading.Event) -> int:
     role = opts.role
     dt = plan.dt_s

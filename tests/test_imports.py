@@ -1,0 +1,105 @@
+"""The shape of the imports (issue 13): a process does not know how it was started, and the
+core does not know the command line, the lab or the dashboards.
+
+Parsed with `ast`, so that an import inside a function counts as much as one at the top; then
+each process entry point imported for real, which catches what the parse cannot (an import
+done by a module the entry point pulls in from elsewhere)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: what only the command line (teleop/cli) and the lab (teleop/lab) may import
+OUTSIDE_THE_CORE = ("teleop.cli", "teleop.lab")
+PROCESSES = ("master_site", "slave_site", "netem")
+
+
+def _module_of(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imported_modules(path: Path, module: str | None = None) -> set[str]:
+    """Every module `path` (the module `module`, by default named after its place in the
+    project) imports, relative imports resolved, each with its parents (`from teleop.cli
+    import run` names `teleop.cli.run`, `teleop.cli` and `teleop`)."""
+    tree = ast.parse(path.read_text(), str(path))
+    module = module or _module_of(path)
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*up, base] if base else up)
+            names = [base, *(f"{base}.{a.name}" for a in node.names)]
+        else:
+            continue
+        for n in names:
+            parts = n.split(".")
+            out.update(".".join(parts[:i]) for i in range(1, len(parts) + 1))
+    return out
+
+
+def core_and_process_files() -> list[Path]:
+    files = [p for pkg in PROCESSES for p in (ROOT / pkg).rglob("*.py")]
+    for p in (ROOT / "teleop").rglob("*.py"):
+        rel = p.relative_to(ROOT / "teleop").parts
+        if rel[0] not in ("cli", "lab"):
+            files.append(p)
+    return sorted(files)
+
+
+def offenders(forbidden: tuple[str, ...]) -> dict[str, list[str]]:
+    bad: dict[str, list[str]] = {}
+    for p in core_and_process_files():
+        hits = sorted(m for m in imported_modules(p) if m in forbidden)
+        if hits:
+            bad[str(p.relative_to(ROOT))] = hits
+    return bad
+
+
+def test_the_parse_sees_imports_anywhere(tmp_path):
+    """The checker itself: an import inside a function, a from-import and a relative one."""
+    f = tmp_path / "probe.py"
+    f.write_text("import json\n\ndef f():\n    from teleop.cli import run\n"
+                 "    import dashboards.blueprints\n\nfrom . import flags\n")
+    mods = imported_modules(f, "teleop.site.probe")
+    assert {"teleop.cli", "teleop.cli.run", "dashboards", "teleop.site.flags"} <= mods
+    assert "teleop.lab" not in mods
+
+
+def test_no_process_and_nothing_in_the_core_imports_the_cli_or_the_lab():
+    assert offenders(OUTSIDE_THE_CORE) == {}
+
+
+@pytest.mark.xfail(strict=True, reason="teleop/recording/recorder.py imports dashboards "
+                   "(dashboard_blueprint) until the recording branch of issue 13 is merged; "
+                   "remove this mark then")
+def test_nothing_in_the_core_imports_dashboards():
+    assert offenders(("dashboards",)) == {}
+
+
+@pytest.mark.parametrize("entry", ["master_site.__main__", "slave_site.__main__",
+                                   "netem.__main__"])
+def test_a_process_entry_point_loads_neither_the_cli_nor_the_lab(entry):
+    code = (f"import sys, {entry}\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'dashboards' or "
+            "m == 'teleop.cli' or m.startswith(('teleop.cli.', 'teleop.lab')))\n"
+            "print(' '.join(bad))\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip() == "", f"{entry} loads {p.stdout.strip()}"
