@@ -20,6 +20,7 @@ from helpers import ROOT, SCENARIOS, run_summary, teleop
 
 from teleop.net import link, wire
 from teleop.procs import module_pid, run_processes
+from teleop.site.process import TELE_BATCH
 
 DEMO = SCENARIOS / "demo.toml"
 
@@ -49,11 +50,29 @@ def site_pid(run_id: str, module: str) -> int:
     return wait_for(lambda: module_pid(run_id, module), 60, f"{module} of {run_id}")
 
 
-def wait_running(run_id: str, timeout: float = 60.0) -> None:
-    """Until the run's sites are past start-up (their logs say so through the ready files)."""
-    site_pid(run_id, "master_site")
-    site_pid(run_id, "slave_site")
-    time.sleep(0.0)
+def spawn_observed_run(tmp: Path, *args: str) -> tuple[subprocess.Popen[str], str]:
+    """`teleop run` with its middleman on a known loopback endpoint, so that a test can watch
+    the run's progress on the wire; returns the launcher and that endpoint."""
+    ep = f"tcp/127.0.0.1:{link.free_port()}"
+    return spawn_run(tmp, *args, "--listen", ep), ep
+
+
+def wait_ticks(ep: str, run_id: str, site: str, ticks: int, timeout: float = 120.0) -> None:
+    """Until `site` has run at least `ticks` ticks, seen as its telemetry arriving (a batch
+    every TELE_BATCH ticks, published as the run goes): readiness, never a guessed sleep.
+    Batches published before this subscribes are not counted, so the count is a lower bound."""
+    need = -(-ticks // TELE_BATCH)
+    with link.open_session([], [ep], mode="client") as ses, \
+            link.Mailbox(ses, link.Keys(run_id).tele(site)) as box:
+        deadline = time.monotonic() + timeout
+        got = 0
+        while got < need:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"{site} of {run_id}: {got * TELE_BATCH} of {ticks} ticks "
+                                     f"within {timeout} s")
+            if box.get(min(left, 1.0)) is not None:
+                got += 1
 
 
 def garbage_payloads(rng: random.Random, run_id: str) -> list[bytes]:
@@ -136,11 +155,11 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
 @pytest.mark.parametrize("victim", ["slave_site", "netem"])
 def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
     run_id = f"kill-{victim}"
-    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id)
+    proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--duration", "60", "--quiet",
+                                  "--run-id", run_id)
     try:
         pid = site_pid(run_id, victim)
-        wait_for(lambda: site_pid(run_id, "master_site"), 60, "master")
-        time.sleep(3.0)  # well into the run
+        wait_ticks(ep, run_id, "master", 500)  # well into the run
         t0 = time.monotonic()
         os.kill(pid, signal.SIGKILL)
         rc = proc.wait(120)
@@ -158,11 +177,12 @@ def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
 @pytest.mark.slow
 def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
     run_id = "freeze-lockstep"
-    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id)
+    proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--duration", "60", "--quiet",
+                                  "--run-id", run_id)
     pid = None
     try:
         pid = site_pid(run_id, "slave_site")
-        time.sleep(3.0)
+        wait_ticks(ep, run_id, "slave", 500)
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
         rc = proc.wait(120)
@@ -184,11 +204,10 @@ def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
 def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path):
     run_id = "sigterm-test"
     rrd = tmp_path / "run.rrd"
-    proc = spawn_run(tmp_path, str(DEMO), "--duration", "60", "--quiet", "--run-id", run_id,
-                     "--save", str(rrd))
+    proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--duration", "60", "--quiet",
+                                  "--run-id", run_id, "--save", str(rrd))
     try:
-        site_pid(run_id, "slave_site")
-        time.sleep(4.0)
+        wait_ticks(ep, run_id, "master", 1000)  # the file must hold more than 500 of them
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(120)
@@ -210,28 +229,39 @@ def test_sigterm_stops_everything_and_keeps_the_recording(tmp_path):
 def test_wall_clock_frozen_peer_holds_then_recouples(tmp_path):
     run_id = "hold-test"
     out = tmp_path / "hold.json"
-    proc = spawn_run(tmp_path, str(DEMO), "--clock", "wall", "--duration", "10", "--quiet",
-                     "--run-id", run_id, "--summary-json", str(out))
+    n = 10_000  # --duration 10 at the scenario's 1 kHz
+    proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--clock", "wall", "--duration", "10",
+                                  "--quiet", "--run-id", run_id, "--summary-json", str(out))
     try:
         pid = site_pid(run_id, "slave_site")
-        time.sleep(5.0)
+        wait_ticks(ep, run_id, "slave", 3000)  # frozen and back with most of the run to go
         os.kill(pid, signal.SIGSTOP)
-        time.sleep(1.5)
+        time.sleep(1.5)  # the fault itself: frozen past the 1 s lease
         os.kill(pid, signal.SIGCONT)
         rc = proc.wait(120)
+        err = proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert rc == 0, proc.stderr.read()[-2000:]
+    assert rc == 0, err[-2000:]
     s = json.loads(out.read_text())
     ev = [e["event"] for e in s["safe_hold"]["master"]["events"]]
     assert "hold" in ev and "recouple" in ev
     assert ev.index("hold") < len(ev) - 1 - ev[::-1].index("recouple")
     assert s["safe_hold"]["master"]["ticks"] > 200  # held at least while frozen (>= 1.25 s)
     assert s["sites_complete"]
-    # frozen past the 1 s lease, the slave was disconnected: what it sent meanwhile is missing,
-    # and the summary says so instead of pretending
-    assert s["complete"] == (s["telemetry_missing_ticks"] == 0)
+    for site in ("master", "slave"):  # each site ran every tick asked for, frozen or not
+        assert s["timing"][site]["ticks"] == n
+    # frozen past the 1 s lease, the slave was disconnected: what it sent meanwhile may be
+    # missing from the telemetry, and then the summary and the launcher say so instead of
+    # pretending; what is there is the run asked for, never more
+    missing = s["telemetry_missing_ticks"]
+    assert 0 <= missing < n // 2 and s["ticks"] <= n
+    if missing:
+        assert not s["complete"]
+        assert f"the summary is partial: {missing} ticks of telemetry are missing" in err
+    else:
+        assert s["complete"] and s["ticks"] == n and "partial" not in err
 
 
 BAD = {
