@@ -11,6 +11,8 @@ import json
 import math
 from typing import Any
 
+from teleop.lifecycle import EXIT_FAIL, EXIT_OK
+
 
 def _fmt(x: Any) -> str:
     if x is None:
@@ -34,7 +36,8 @@ def cmd_certify(a: argparse.Namespace) -> int:
         print(json.dumps(d, indent=2))
     else:
         print_certificate(plan, d)
-    return 0 if (d["feasible"] or d["theorem"] == "none") and d["sampled_ok"] else 1
+    ok = (d["feasible"] or d["theorem"] == "none") and d["sampled_ok"]
+    return EXIT_OK if ok else EXIT_FAIL
 
 
 def certificate_report(plan: Any) -> dict[str, Any]:

@@ -9,7 +9,6 @@ terminals or two hosts, observed by ``teleop watch``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import secrets
 import shutil
@@ -22,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from teleop.cli.sinks import add_recording_args, finish_recording, hold_viewer, make_recorder
+from teleop.cli.sinks import add_recording_args, finish_recording, hand_over, make_recorder
 from teleop.errors import ConfigError, PeerLost
 from teleop.flags import add_scenario_args, apply_zenoh_config, load_plan, scenario_args_of
 from teleop.lifecycle import EXIT_CONFIG, EXIT_INT, EXIT_OK, EXIT_PEER, wait_ready_file
@@ -182,13 +181,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         if not failed_keep_logs(children, work):
             shutil.rmtree(work, ignore_errors=True)
         finish_recording(rec, summary, serve=bool(a.serve))
-    if a.summary_json:
-        Path(a.summary_json).write_text(json.dumps(summary, indent=2))
-    if not a.quiet:
-        from teleop.cli.console import print_summary
-
-        print_summary(summary)
-    hold_viewer(rec)
+    hand_over(a, summary, rec)
     if not summary.get("sites_complete", True):
         return EXIT_PEER
     if not summary.get("complete", True):

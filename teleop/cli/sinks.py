@@ -1,10 +1,13 @@
-"""The Rerun sinks a command asks for (``--save``, ``--viewer``, ``--spawn``, ``--serve``):
-``teleop run`` and ``teleop watch`` record what they collect through these."""
+"""Where the results of ``teleop run`` and ``teleop watch`` go: the Rerun sinks asked for
+(``--save``, ``--viewer``, ``--spawn``, ``--serve``), then the summary (``--summary-json``,
+the table unless ``--quiet``)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from teleop.flags import overrides_of
@@ -41,6 +44,17 @@ def finish_recording(rec: Any, summary: dict[str, Any] | None, *, serve: bool) -
     if summary is not None:
         rec.log_summary(summary)
     rec.close(keep_serving=serve and summary is not None)  # a failed run: stop it now
+
+
+def hand_over(a: argparse.Namespace, summary: dict[str, Any], rec: Any) -> None:
+    """The summary to its file and the terminal; then a served viewer is held."""
+    if a.summary_json:
+        Path(a.summary_json).write_text(json.dumps(summary, indent=2))
+    if not a.quiet:
+        from teleop.cli.console import print_summary
+
+        print_summary(summary)
+    hold_viewer(rec)
 
 
 def hold_viewer(rec: Any) -> None:

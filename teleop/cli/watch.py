@@ -4,13 +4,11 @@ both sites' telemetry, record it if asked, print the summary."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
-from teleop.cli.sinks import add_recording_args, finish_recording, hold_viewer, make_recorder
+from teleop.cli.sinks import add_recording_args, finish_recording, hand_over, make_recorder
 from teleop.errors import PeerLost
 from teleop.flags import (
     add_network_args,
@@ -63,13 +61,7 @@ def cmd_watch(a: argparse.Namespace) -> int:
         finally:
             col.close()
             finish_recording(rec, summary, serve=bool(a.serve))
-    if a.summary_json:
-        Path(a.summary_json).write_text(json.dumps(summary, indent=2))
-    if not a.quiet:
-        from teleop.cli.console import print_summary
-
-        print_summary(summary)
-    hold_viewer(rec)
+    hand_over(a, summary, rec)
     return EXIT_OK if summary.get("sites_complete") else EXIT_PEER
 
 
