@@ -53,18 +53,19 @@ def imported_modules(path: Path, module: str | None = None) -> set[str]:
     return out
 
 
-def core_and_process_files() -> list[Path]:
-    files = [p for pkg in PROCESSES for p in (ROOT / pkg).rglob("*.py")]
-    for p in (ROOT / "teleop").rglob("*.py"):
-        rel = p.relative_to(ROOT / "teleop").parts
-        if rel[0] not in ("cli", "lab"):
-            files.append(p)
-    return sorted(files)
+def process_files() -> list[Path]:
+    return sorted(p for pkg in PROCESSES for p in (ROOT / pkg).rglob("*.py"))
 
 
-def offenders(forbidden: tuple[str, ...]) -> dict[str, list[str]]:
+def core_files() -> list[Path]:
+    """teleop/ but its command line and its lab."""
+    return sorted(p for p in (ROOT / "teleop").rglob("*.py")
+                  if p.relative_to(ROOT / "teleop").parts[0] not in ("cli", "lab"))
+
+
+def offenders(files: list[Path], forbidden: tuple[str, ...]) -> dict[str, list[str]]:
     bad: dict[str, list[str]] = {}
-    for p in core_and_process_files():
+    for p in files:
         hits = sorted(m for m in imported_modules(p) if m in forbidden)
         if hits:
             bad[str(p.relative_to(ROOT))] = hits
@@ -82,14 +83,18 @@ def test_the_parse_sees_imports_anywhere(tmp_path):
 
 
 def test_no_process_and_nothing_in_the_core_imports_the_cli_or_the_lab():
-    assert offenders(OUTSIDE_THE_CORE) == {}
+    assert offenders(process_files() + core_files(), OUTSIDE_THE_CORE) == {}
+
+
+def test_no_process_imports_the_dashboards():
+    assert offenders(process_files(), ("dashboards",)) == {}
 
 
 @pytest.mark.xfail(strict=True, reason="teleop/recording/recorder.py imports dashboards "
                    "(dashboard_blueprint) until the recording branch of issue 13 is merged; "
                    "remove this mark then")
-def test_nothing_in_the_core_imports_dashboards():
-    assert offenders(("dashboards",)) == {}
+def test_nothing_in_the_core_imports_the_dashboards():
+    assert offenders(core_files(), ("dashboards",)) == {}
 
 
 @pytest.mark.parametrize("entry", ["master_site.__main__", "slave_site.__main__",
