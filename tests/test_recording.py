@@ -312,8 +312,8 @@ def test_recorder_embeds_a_blueprint_file(tmp_path: Path) -> None:
 
 
 def _cli(*argv: str) -> tuple[int, str]:
-    from teleop.cli.main import _Parser
     from teleop.cli.replay import register
+    from teleop.flags import Parser as _Parser
 
     p = _Parser(prog="teleop")
     register(p.add_subparsers(dest="cmd", required=True, parser_class=_Parser))
@@ -340,16 +340,8 @@ def test_cli_summarize_and_replay(rrd: Path, plan: Plan, view: JointView, tmp_pa
         (ROOT / "dashboards" / "stability.rbl").is_file()
 
 
-def test_the_core_never_imports_dashboards() -> None:
-    """The dashboards are handed to the recorder by the command line: no module of the shared
-    package outside ``teleop/cli`` imports them."""
-    import re
-
-    pat = re.compile(r"^\s*(import dashboards|from dashboards\b)", re.M)
-    pkg = ROOT / "teleop"
-    bad = [str(p.relative_to(ROOT)) for p in pkg.rglob("*.py")
-           if "cli" not in p.relative_to(pkg).parts[:1] and pat.search(p.read_text())]
-    assert bad == []
+def test_the_command_line_hands_a_dashboard_blueprint_to_the_recorder() -> None:
+    """What ``make_recorder`` passes (the core never imports the dashboards: test_imports)."""
     import rerun.blueprint as rrb
 
     import dashboards
