@@ -70,7 +70,7 @@ def receiver(a: argparse.Namespace) -> int:
     """The slave stand-in: timestamps every arrival on m2s/rx and on the direct key."""
     import zenoh
 
-    from teleop.net import link, wire
+    from teleop.net import link, samples
 
     keys = link.Keys(a.run_id)
     token = Path(a.token_file).read_text().strip()
@@ -80,12 +80,11 @@ def receiver(a: argparse.Namespace) -> int:
     def on_netem(sample: zenoh.Sample) -> None:
         t = time.monotonic_ns()
         raw = sample.payload.to_bytes()
-        d = wire.decode_deliver(raw, run=a.run_id, token=token, n=None, src="master")
-        if isinstance(d, wire.Deliver):
-            for it in d.items:
-                if isinstance(it.sample, wire.Sample):
-                    with lock:
-                        arrivals["netem"].append((it.sample.seq, t))
+        d = samples.decode_delivers(raw, run=a.run_id, token=token, n=None, src="master")
+        if isinstance(d, samples.DeliverColumns):
+            with lock:
+                arrivals["netem"].extend((seq, t) for seq, ok in zip(d.seq, d.ok, strict=True)
+                                         if ok)
 
     def on_direct(sample: zenoh.Sample) -> None:
         t = time.monotonic_ns()
@@ -118,7 +117,7 @@ def sender(ses, ses_direct, a: argparse.Namespace,  # type: ignore[no-untyped-de
            run_id: str, token: str, n_msgs: int, out: str) -> dict[str, list[int]]:
     """The master stand-in (in this process): one sample through the middleman and one direct
     payload per period, alternating which goes first."""
-    from teleop.net import link, wire
+    from teleop.net import link, samples, wire
     from teleop.site.clock import Pacer
 
     keys = link.Keys(run_id)
@@ -140,8 +139,8 @@ def sender(ses, ses_direct, a: argparse.Namespace,  # type: ignore[no-untyped-de
             for which in (("netem", "direct") if k % 2 == 0 else ("direct", "netem")):
                 if which == "netem":
                     now = time.monotonic_ns()
-                    msg = wire.encode_sample_values(run=run_id, token=token, src="master",
-                                                    seq=k, t=(now - t0) / 1e9, q=qv, qd=qv)
+                    msg = samples.encode_samples(run=run_id, token=token, src="master",
+                                                 seq0=k, t=[(now - t0) / 1e9], q=qv, qd=qv)
                     if not pad:
                         pad = bytes(max(0, len(msg) - 8))
                     sent["netem"][k] = time.monotonic_ns()

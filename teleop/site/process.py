@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,8 +31,8 @@ import numpy as np
 
 from teleop.control.base import Remote
 from teleop.errors import PeerLost, TeleopError
-from teleop.net import link, wire
-from teleop.net.roles import Site, other
+from teleop.net import link, samples, wire
+from teleop.net.roles import Site, direction_in, direction_out, other
 from teleop.net.timeline import timeline
 from teleop.observe.telemetry import encode_tele
 from teleop.plan import Plan
@@ -61,12 +61,37 @@ class SiteOptions:
     quiet: bool = False
 
 
-def _direction_in(role: Site) -> str:
-    return "slave_to_master" if role == "master" else "master_to_slave"
+@dataclass(frozen=True)
+class Received(Remote):
+    """The other site's sample as received: q, qd and the named columns its controller
+    declared (`x`, name -> k values; empty unless it declares any), passed through."""
+
+    x: Mapping[str, np.ndarray] = field(default_factory=lambda: samples.NO_X)
 
 
-def _direction_out(role: Site) -> str:
-    return "master_to_slave" if role == "master" else "slave_to_master"
+def take_deliveries_into(buf: ReleaseBuffer, rejects: Counter[str], msgs: list[bytes], *,
+                         run: str, token: str, n: int, src: Site, lockstep: bool,
+                         now_s: float | None, horizon: int) -> int:
+    """Decode `delivers` messages into the release buffer, count what is rejected (a message,
+    or a row), and return the horizon advanced by them (lockstep; wall sends none)."""
+    add = buf.add
+    for raw in msgs:
+        d = samples.decode_delivers(raw, run=run, token=token, n=n, src=src, now_s=now_s)
+        if isinstance(d, wire.Reject):
+            rejects[d.reason] += 1
+            continue
+        rts = d.release_tick if lockstep else None
+        q, qd, x, seqs, ts, reason = d.q, d.qd, d.x, d.seq, d.t, d.reason
+        for i, ok in enumerate(d.ok):
+            if not ok:
+                rejects[reason[i] or "bad_schema"] += 1
+                continue
+            remote = Received(q[i], qd[i], {k: v[i] for k, v in x.items()}) if x \
+                else Remote(q[i], qd[i])
+            add(-1 if rts is None else rts[i], seqs[i], ts[i], remote)
+        if d.horizon is not None and d.horizon > horizon:
+            horizon = d.horizon
+    return horizon
 
 
 def log(opts: SiteOptions, msg: str) -> None:
@@ -91,7 +116,7 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
         try:
             # the samples' callback on Zenoh's receive thread: one thread wake-up less per
             # message (this loop releases the GIL often: sys.setswitchinterval in site_main)
-            rx = link.Mailbox(ses, keys.rx(_direction_in(role)), direct=True)
+            rx = link.Mailbox(ses, keys.rx(direction_in(role)), direct=True)
             closers.append(rx)
             ctl = link.Mailbox(ses, keys.start)
             closers.append(ctl)
@@ -100,7 +125,7 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             stopbox = StopSignal(stopbox_raw, opts.run_id, opts.token)
             watch = link.PeerWatch(ses, keys.alive_any)
             closers.append(watch)
-            tx = link.Publisher(ses, keys.tx(_direction_out(role)))
+            tx = link.Publisher(ses, keys.tx(direction_out(role)))
             closers.append(tx)
             # telemetry from a thread of its own: a blocked put (a slow observer) must not stall
             # the control loop (bench/README.md: up to 12 ms per 80 KB batch inline)
@@ -175,21 +200,21 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     n = plan.n
     src = other(role)
     run, tok = opts.run_id, opts.token
-    horizon = start.min_ticks.get(_direction_in(role), 1) - 1
+    horizon = start.min_ticks.get(direction_in(role), 1) - 1
     t0_local_ns = start.t0_ns - offset.offset_ns
     pacer = None if lockstep else Pacer(t0_local_ns, dt)
     peer_keys = [link.Keys(run).alive(r) for r in ("netem", src)]
     wall0 = time.monotonic()
     periods: list[float] = []
     wait_s = 0.0  # lockstep: blocked on the inbound horizon
-    # Lockstep: publish the samples in batches, one message each way per batch (the middleman
-    # answers a batch with one `delivers`). A batch is flushed every min_ticks(out) samples (the
-    # lookahead the other site has on ours: it cannot get further ahead than that anyway) and
-    # whenever this site must wait, so that the two never wait for each other. Smaller batches
-    # would hide the transport latency better, but on the 2-core VM each message costs more CPU
-    # than the wait costs time (bench/README.md).
-    batcher = wire.SampleBatcher(run=run, token=tok, src=role, n=n) if lockstep else None
-    batch_ticks = max(1, start.min_ticks.get(_direction_out(role), 1))
+    # Wall: one one-row `samples` per tick. Lockstep: the samples in batches, one message each
+    # way per batch (the middleman answers a batch with one `delivers`). A batch is flushed
+    # every min_ticks(out) samples (the lookahead the other site has on ours: it cannot get
+    # further ahead than that anyway) and whenever this site must wait, so that the two never
+    # wait for each other. Smaller batches would hide the transport latency better, but on the
+    # 2-core VM each message costs more CPU than the wait costs time (bench/README.md).
+    batcher = samples.SampleBatcher(run=run, token=tok, src=role, n=n)
+    batch_ticks = max(1, start.min_ticks.get(direction_out(role), 1)) if lockstep else 1
     guard = SafeHold(plan, opts, eng, watch, peer_keys)
     tl = timeline(role)  # lockstep critical path, for bench/lockstep_timeline.py (off by default)
     spin_s = lockstep_spin_s() if lockstep else 0.0
@@ -198,30 +223,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
         nonlocal horizon
         if lockstep and tl.enabled:
             tl.record("take", "", len(msgs))
-        for raw in msgs:
-            d = wire.decode_deliver_columns(raw, run=run, token=tok, n=n, src=src, now_s=now_s)
-            if isinstance(d, wire.Reject):
-                rejects[d.reason] += 1
-                continue
-            if isinstance(d, wire.DeliverColumns):  # a lockstep batch: no object per row
-                add = inbox.add
-                rts = d.release_tick if lockstep else None
-                q, qd, seqs, ts, reason = d.q, d.qd, d.seq, d.t, d.reason
-                for i, ok in enumerate(d.ok):
-                    if ok:
-                        add(-1 if rts is None else rts[i], seqs[i], ts[i], Remote(q[i], qd[i]))
-                    else:
-                        rejects[reason[i] or "bad_schema"] += 1
-            else:
-                for it in d.items:
-                    s = it.sample
-                    if isinstance(s, wire.Reject):
-                        rejects[s.reason] += 1
-                        continue
-                    rt = it.release_tick if (lockstep and it.release_tick is not None) else -1
-                    inbox.add(rt, s.seq, s.t, Remote(np.asarray(s.q), np.asarray(s.qd)))
-            if d.horizon is not None and d.horizon > horizon:
-                horizon = d.horizon
+        horizon = take_deliveries_into(inbox, rejects, msgs, run=run, token=tok, n=n, src=src,
+                                       lockstep=lockstep, now_s=now_s, horizon=horizon)
 
     k = 0
     status = 0
@@ -235,7 +238,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             period = 0.0
             t_now = None
             if lockstep:
-                if horizon < k and batcher is not None and len(batcher):
+                if horizon < k and len(batcher):
                     tl.record("flush", "", k)
                     tx.put(batcher.encode())
                 if horizon < k:
@@ -278,14 +281,10 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 coupling, held = guard.check(k, t_now, held)
             out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling,
                            hold=coupling < 1.0)
-            if batcher is not None:
-                batcher.add(k, k * dt, out.q, out.qd)
-                if len(batcher) >= batch_ticks:
-                    tl.record("flush", "", k)
-                    tx.put(batcher.encode())
-            else:
-                tx.put(wire.encode_sample_values(run=run, token=tok, src=role, seq=k, t=k * dt,
-                                                 q=out.q, qd=out.qd))
+            batcher.add(k, k * dt, out.q, out.qd)
+            if len(batcher) >= batch_ticks:
+                tl.record("flush", "", k)
+                tx.put(batcher.encode())
             if pacer is not None:
                 eng.buf.cols["overrun"][eng.buf.i - 1] = pacer.done(k)
             if eng.buf.full:
@@ -295,7 +294,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
         else:
             k = N
     finally:
-        if batcher is not None and len(batcher):
+        if len(batcher):
             tx.put(batcher.encode())
         tr = eng.buf.flush()
         if tr is not None:

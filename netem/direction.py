@@ -1,0 +1,233 @@
+"""One direction of the middleman: the sending site's `samples` in, the other site's
+`delivers` out, through a seeded `Channel`.
+
+One receive path for every message and both clocks: decode (`teleop.net.samples`), admit each
+row (`Inbox`: newest seq), decide each admitted row's copies (`Channel.decide`), record, then
+hand the rows to the clock's way out:
+- lockstep (`LockstepOut`): at once, one `delivers` per message with every copy's
+  `release_tick = seq + ticks(d)` and `horizon = newest seq + min_ticks`. Samples of one stream
+  come in seq order over one reliable link, so every later sample j' has
+  `release_tick >= j' + min_ticks > horizon`: the horizon never lies. The send time used is
+  `seq * dt_s`.
+- wall (`WallOut`): each copy as a one-row `delivers` at `t0 + t_send + d`, by the release
+  thread; a copy already late is counted (`late_on_arrival`) and released at once.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Protocol
+
+from netem.models import Channel, direction_seed, ticks
+from netem.release import ReleaseThread
+from netem.stats import DirectionStats, RecordBatch
+from teleop.net import link, samples, wire
+from teleop.net.netconfig import ChannelSpec
+from teleop.net.roles import Direction, sender
+from teleop.net.timeline import Timeline
+
+# (seq, t_send, delays, release ticks) of one admitted row
+Decision = tuple[int, float, list[float], list[int]]
+
+
+class Way(Protocol):
+    """How the decided rows of one message leave the middleman (the clock's part)."""
+
+    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
+               ) -> tuple[Decision, list[float]]:
+        """Row i's copies, and their release points (s or ticks) for the stats."""
+
+    def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
+                decisions: list[Decision]) -> None: ...
+
+
+class DirectionLink:
+    """Everything of one direction: channel, inbox, stats, records, publishers, listener."""
+
+    def __init__(
+        self,
+        direction: Direction,
+        spec: ChannelSpec,
+        seed: int,
+        *,
+        session: Any,
+        keys: link.Keys,
+        run_id: str,
+        token: str,
+        n_dof: int | None,
+        lockstep: bool,
+        future_tolerance_s: float,
+    ) -> None:
+        self.direction = direction
+        self.src = sender(direction)
+        self.spec = spec
+        self.run_id, self.token = run_id, token
+        self.lockstep = lockstep
+        self.future_tolerance_s = future_tolerance_s
+        self.channel = Channel(spec, direction_seed(seed, direction))
+        self.inbox = samples.Inbox(run=run_id, token=token, n=n_dof, src=self.src)
+        self.stats = DirectionStats()
+        self.records = RecordBatch(direction, lockstep)
+        self.way: Way | None = None  # set by the middleman before `begin`
+        self.t0_ns = 0
+        self.pub_rx = link.Publisher(session, keys.rx(direction), priority=link.PRIORITY_SAMPLES)
+        self.pub_net = link.Publisher(
+            session, keys.net(direction), priority=link.PRIORITY_TELEMETRY
+        )
+        # Samples are handled on Zenoh's receive thread as they arrive (decided, then published
+        # or scheduled): no queue and no wakeup of the main thread per message. Before the run
+        # starts they are held, and handled in arrival order once it has (`begin`).
+        self.timeline: Timeline | None = None  # set by the middleman when benchmarking
+        self._lock = threading.Lock()
+        self._started = False
+        self._early: list[bytes] = []
+        self.listener = link.Listener(session, keys.tx(direction), self._handle)
+
+    def _handle(self, buf: bytes) -> None:
+        tl = self.timeline
+        if tl is not None:
+            tl.record("in", self.direction)
+        with self._lock:
+            if self._started:
+                self.receive(buf)
+                if tl is not None:
+                    tl.record("out", self.direction)
+            else:
+                self._early.append(buf)
+
+    def begin(self, t0_ns: int, way: Way) -> None:
+        with self._lock:
+            self.t0_ns, self.way = t0_ns, way
+            self._started = True
+            early, self._early = self._early, []
+            for buf in early:
+                self.receive(buf)
+
+    def receive(self, buf: bytes) -> None:
+        """The one receive path: decode, admit, decide and forward one `samples` message."""
+        way = self.way
+        assert way is not None
+        t_recv = (time.monotonic_ns() - self.t0_ns) / 1e9
+        b = samples.decode_samples(
+            buf, run=self.run_id, token=self.token, n=self.inbox.n, src=self.src,
+            now_s=None if self.lockstep else t_recv, future_tolerance_s=self.future_tolerance_s,
+        )
+        if isinstance(b, wire.Reject):
+            self.count_reject(self.inbox.reject(b.reason))
+            return
+        rows: list[int] = []
+        decisions: list[Decision] = []
+        stats, channel = self.stats, self.channel
+        for i, reason in enumerate(self.inbox.admit(b)):
+            if reason is not None:
+                self.count_reject(reason)
+                continue
+            decision, points = way.decide(channel, b, i)
+            stats.received += 1
+            stats.decided(points)
+            stats.delays_s.extend(decision[2])
+            rows.append(i)
+            decisions.append(decision)
+        if rows:
+            self.records.add_many(decisions, t_recv)
+            way.forward(self, b, rows, decisions)
+
+    def count_reject(self, reason: wire.RejectReason) -> None:
+        self.stats.rejected[reason] += 1
+        self.records.add_reject(reason)
+
+    def stop_receiving(self) -> None:
+        self.listener.close()
+        with self._lock:  # a sample being handled finishes first; later ones are dropped
+            self._started = False
+
+    @property
+    def newest_seq(self) -> int:
+        return self.inbox.newest.get(self.src, -1)
+
+    def close(self) -> None:
+        self.listener.close()
+        self.pub_rx.close()
+        self.pub_net.close()
+
+
+def _columns(b: samples.SampleBatch, idx: list[int]) -> dict[str, bytes]:
+    """The bin columns (q, qd, x.*) of rows `idx` of a batch, as float64 LE bytes."""
+    n = len(b)
+    return {k: samples.take_rows(raw, n, idx) for k, raw in b.raw.items()}
+
+
+def _delivers(d: DirectionLink, b: samples.SampleBatch, idx: list[int], seqs: list[int],
+              release_tick: list[int] | None, delays: list[float], horizon: int | None) -> bytes:
+    cols = _columns(b, idx)
+    return samples.encode_delivers(
+        run=d.run_id, token=d.token, src=d.src, seq=seqs, t=[b.t[i] for i in idx],
+        release_tick=release_tick, delay_s=delays, q=cols.pop("q"), qd=cols.pop("qd"),
+        x={k[2:]: v for k, v in cols.items()}, horizon=horizon,
+    )
+
+
+class LockstepOut:
+    """Lockstep: one `delivers` per message at once, with release ticks and the horizon."""
+
+    def __init__(self, dt_s: float) -> None:
+        self.dt_s = dt_s
+
+    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
+               ) -> tuple[Decision, list[float]]:
+        dt = self.dt_s
+        seq = b.seq0 + i
+        t_send = seq * dt
+        delays = channel.decide(seq, t_send)
+        rts = [seq + ticks(x, dt) for x in delays]
+        return (seq, t_send, delays, rts), [float(r) for r in rts]
+
+    def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
+                decisions: list[Decision]) -> None:
+        idx: list[int] = []
+        seqs: list[int] = []
+        rts: list[int] = []
+        delays: list[float] = []
+        for i, (seq, _t, ds, rs) in zip(rows, decisions, strict=True):
+            idx.extend([i] * len(rs))
+            seqs.extend([seq] * len(rs))
+            rts.extend(rs)
+            delays.extend(ds)
+        # a message whose rows were all lost still goes out (no copies): the horizon advances
+        horizon = decisions[-1][0] + d.channel.min_ticks
+        d.pub_rx.put(_delivers(d, b, idx, seqs, rts, delays, horizon))
+        d.stats.released += len(idx)
+
+
+class WallOut:
+    """Wall clock: each copy a one-row `delivers`, published at its release time."""
+
+    def __init__(self, release: ReleaseThread) -> None:
+        self.release = release
+
+    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
+               ) -> tuple[Decision, list[float]]:
+        seq = b.seq0 + i
+        t_send = b.t[i]
+        delays = channel.decide(seq, t_send)
+        return (seq, t_send, delays, []), [t_send + x for x in delays]
+
+    def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
+                decisions: list[Decision]) -> None:
+        now_ns = time.monotonic_ns()
+        for i, (seq, t_send, delays, _rts) in zip(rows, decisions, strict=True):
+            for x in delays:
+                release_ns = d.t0_ns + round((t_send + x) * 1e9)
+                if release_ns <= now_ns:
+                    d.stats.late_on_arrival += 1
+                payload = _delivers(d, b, [i], [seq], None, [x], None)
+                self.release.schedule(release_ns, d.direction, seq, payload)
+
+
+def make_way(lockstep: bool, dt_s: float, release: ReleaseThread | None) -> Way:
+    if lockstep:
+        return LockstepOut(dt_s)
+    assert release is not None
+    return WallOut(release)
+
