@@ -24,7 +24,7 @@ if __name__ == "__main__":  # run as a child: make the project importable
     sys.path.insert(0, str(ROOT))
 
 from teleop.errors import ConfigError  # noqa: E402
-from teleop.net import link, wire  # noqa: E402
+from teleop.net import link, samples  # noqa: E402
 
 RUN = "linktest"
 TOKEN = "t0k"
@@ -40,7 +40,7 @@ def child_sub(ready: str, result: str, n: int) -> int:
     with link.open_session(["tcp/127.0.0.1:0"], [], mode="peer") as ses:
         mb = link.Mailbox(ses, keys.m2s_tx, maxlen=None)
         tok = link.Token(ses, keys.alive("slave"))
-        inbox = wire.Inbox(run=RUN, token=TOKEN, n=N_DOF, src="master")
+        inbox = samples.Inbox(run=RUN, token=TOKEN, n=N_DOF, src="master")
         seqs: list[int] = []
         try:
             link.write_ready_file(ready, {"endpoints": link.bound_endpoints(ses)})
@@ -49,9 +49,7 @@ def child_sub(ready: str, result: str, n: int) -> int:
                 buf = mb.get(0.5)
                 if buf is None:
                     continue
-                s = inbox.receive(buf)
-                if isinstance(s, wire.Sample):
-                    seqs.append(s.seq)
+                seqs.extend(inbox.receive(buf))
             Path(result).write_text(
                 json.dumps({"seqs": seqs, "rejects": dict(inbox.rejects), "dropped": mb.dropped})
             )
@@ -73,8 +71,8 @@ def child_pub(endpoint: str, n: int) -> int:
             for j in range(n):
                 q[0] = j
                 pub.put(
-                    wire.encode_sample_values(
-                        run=RUN, token=TOKEN, src="master", seq=j, t=j * 1e-3, q=q, qd=q
+                    samples.encode_samples(
+                        run=RUN, token=TOKEN, src="master", seq0=j, t=[j * 1e-3], q=q, qd=q
                     )
                 )
             # Stay until the subscriber has everything (it drops its token when done).

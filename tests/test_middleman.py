@@ -21,13 +21,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
 from netem.models import Channel, direction_seed, ticks
-from teleop.net import link, wire
+from teleop.net import link, samples, wire
 from teleop.net.netconfig import NetworkConfig
-from teleop.net.roles import DIRECTIONS
+from teleop.net.roles import DIRECTIONS, SITES, Direction, sender
 
 pytestmark = pytest.mark.slow
 
@@ -35,7 +36,6 @@ ROOT = Path(__file__).resolve().parents[1]
 RUN = "mmtest"
 TOKEN = "tok-123"
 N_DOF = 3
-SRC = {"master_to_slave": "master", "slave_to_master": "slave"}
 
 
 @contextmanager
@@ -99,9 +99,9 @@ class FakeSites:
         self.tx = {d: self._own(link.Publisher(session, keys.tx(d))) for d in DIRECTIONS}
         self.hello = {
             r: self._own(link.Publisher(session, keys.hello(r), priority=link.PRIORITY_CONTROL))
-            for r in wire.ROLES
+            for r in SITES
         }
-        self.tokens = {r: self._own(link.Token(session, keys.alive(r))) for r in wire.ROLES}
+        self.tokens = {r: self._own(link.Token(session, keys.alive(r))) for r in SITES}
 
     def _own(self, x: Any) -> Any:
         self.closers.append(x.close)
@@ -114,7 +114,7 @@ class FakeSites:
     def handshake(self, timeout_s: float = 15.0) -> wire.Start:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for r in wire.ROLES:
+            for r in SITES:
                 self.hello[r].put(
                     wire.encode_hello(run=RUN, token=TOKEN, role=r, pid=os.getpid(), host="test")
                 )
@@ -127,13 +127,12 @@ class FakeSites:
                 return msg
         raise TimeoutError("no start message")
 
-    def send(self, direction: str, seq: int, t: float) -> bytes:
+    def send(self, direction: Direction, seq: int, t: float) -> bytes:
+        """A one-row `samples` (what a wall site sends per tick); returns its q as bytes."""
         q = np.full(N_DOF, 0.001 * seq)
-        buf = wire.encode_sample_values(
-            run=RUN, token=TOKEN, src=SRC[direction], seq=seq, t=t, q=q, qd=-q
-        )
-        self.tx[direction].put(buf)
-        return buf
+        self.tx[direction].put(samples.encode_samples(
+            run=RUN, token=TOKEN, src=sender(direction), seq0=seq, t=[t], q=q, qd=-q))
+        return q.tobytes()
 
     def netstats(self, direction: str, timeout_s: float = 5.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
@@ -193,7 +192,7 @@ def test_lockstep_release_ticks_and_horizon(tmp_path: Path) -> None:
                 for d in DIRECTIONS:
                     assert start.min_ticks[d] == replica[d].min_ticks
                 assert start.min_ticks["master_to_slave"] == 4  # ceil(3.5 ms / 1 ms)
-                raws: dict[str, dict[int, bytes]] = {d: {} for d in DIRECTIONS}
+                raws: dict[Direction, dict[int, bytes]] = {d: {} for d in DIRECTIONS}
                 for j in range(n):
                     for d in DIRECTIONS:
                         raws[d][j] = sites.send(d, j, j * dt)
@@ -213,12 +212,11 @@ def test_lockstep_release_ticks_and_horizon(tmp_path: Path) -> None:
 
 
 def check_lockstep_stream(
-    sites: FakeSites, d: str, raws: dict[int, bytes], ch: Channel, n: int, dt: float
+    sites: FakeSites, d: Direction, raws: dict[int, bytes], ch: Channel, n: int, dt: float
 ) -> None:
     min_ticks = ch.min_ticks
     delivered_ticks: dict[int, list[int]] = {}
     horizon_prev = min_ticks - 1
-    undelivered_ok: list[tuple[int, int]] = []  # (release_tick, seq) seen so far
     seq_expected = 0
     deadline = time.monotonic() + 15.0
     while seq_expected < n:
@@ -226,21 +224,19 @@ def check_lockstep_stream(
         buf = sites.rx[d].get(0.5)
         if buf is None:
             continue
-        msg = wire.decode_deliver(buf, run=RUN, token=TOKEN, n=N_DOF, src=SRC[d])
-        assert isinstance(msg, wire.Deliver), msg
+        msg = samples.decode_delivers(buf, run=RUN, token=TOKEN, n=N_DOF, src=sender(d))
+        assert isinstance(msg, samples.DeliverColumns), msg
+        assert msg.release_tick is not None
         j = seq_expected
         want = ch.decide(j, j * dt)
-        got = [(it.release_tick, it.delay_s) for it in msg.items]
-        assert [x for _, x in got] == want, f"{d} seq {j}"
-        for it in msg.items:
-            assert isinstance(it.sample, wire.Sample)
-            assert it.sample.seq == j
-            assert it.raw == raws[j]
-            assert it.release_tick == j + ticks(it.delay_s, dt)
-            assert it.release_tick - j >= min_ticks
-            assert it.delay_s <= ch.spec.cap_s
-            undelivered_ok.append((it.release_tick, j))
-        delivered_ticks[j] = [it.release_tick for it in msg.items if it.release_tick is not None]
+        assert msg.delay_s == want, f"{d} seq {j}"
+        for i, rt in enumerate(msg.release_tick):
+            assert msg.seq[i] == j and msg.ok[i]
+            assert msg.q[i].tobytes() == raws[j]
+            assert rt == j + ticks(msg.delay_s[i], dt)
+            assert rt - j >= min_ticks
+            assert msg.delay_s[i] <= ch.spec.cap_s
+        delivered_ticks[j] = list(msg.release_tick)
         assert msg.horizon == j + min_ticks
         assert msg.horizon > horizon_prev
         horizon_prev = msg.horizon
@@ -273,23 +269,24 @@ def test_wall_constant_delay(tmp_path: Path) -> None:
     dt = 0.001
     expected = {"master_to_slave": 0.02, "slave_to_master": 0.01}
     keys = link.Keys(RUN)
-    arrivals: dict[str, list[tuple[int, int, float]]] = {d: [] for d in DIRECTIONS}
+    arrivals: dict[Direction, list[tuple[int, int, float]]] = {d: [] for d in DIRECTIONS}
     stop_rx = threading.Event()
     with middleman(tmp_path, WALL_TOML, clock="wall", seed=3) as (proc, eps):
         with link.open_session([], eps, mode="client") as session:
             sites = FakeSites(session, keys)
 
-            def receiver(d: str) -> None:
+            def receiver(d: Direction) -> None:
                 while not stop_rx.is_set():
                     buf = sites.rx[d].get(0.1)
                     if buf is None:
                         continue
                     now = time.monotonic_ns()
-                    msg = wire.decode_deliver(buf, run=RUN, token=TOKEN, n=N_DOF, src=SRC[d])
-                    assert isinstance(msg, wire.Deliver)
-                    for it in msg.items:
-                        assert isinstance(it.sample, wire.Sample)
-                        arrivals[d].append((it.sample.seq, now, it.delay_s))
+                    msg = samples.decode_delivers(buf, run=RUN, token=TOKEN, n=N_DOF,
+                                                  src=sender(d))
+                    assert isinstance(msg, samples.DeliverColumns)
+                    # wall: one copy per message, no release tick, no horizon
+                    assert len(msg) == 1 and msg.release_tick is None and msg.horizon is None
+                    arrivals[d].append((msg.seq[0], now, msg.delay_s[0]))
 
             threads = [threading.Thread(target=receiver, args=(d,)) for d in DIRECTIONS]
             try:
@@ -380,15 +377,18 @@ duplicate = 0.1
 
 
 def test_lockstep_batches_are_decided_row_by_row(tmp_path: Path) -> None:
-    """A `samples` batch gets exactly the decisions, records and rejects of its rows sent one by
-    one: a non-finite row and an old (stale) batch are counted and skipped, the seeded channel
-    is not advanced by them, and the one `delivers` answer carries the rows' values unchanged."""
+    """Each row of a `samples` batch is decided as if it came alone: a non-finite row, an old
+    (stale) batch and messages of version 1 are counted and skipped, the seeded channel is not
+    advanced by them, and the one `delivers` answer carries the rows' values and named columns
+    unchanged (a duplicated row twice)."""
     seed, dt, d = 5, 0.001, "master_to_slave"
     net = NetworkConfig.model_validate(tomllib.loads(BATCH_TOML)["network"])
     replica = Channel(net.channel(d, clock="lockstep", dt_s=dt), direction_seed(seed, d))
     keys = link.Keys(RUN)
     rng = np.random.default_rng(0)
-    sent: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    sent: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    v1_sample = {"v": 1, "kind": "sample", "run": RUN, "tok": TOKEN, "src": "master",
+                 "seq": 10, "t": 0.01, "q": [0.0] * N_DOF, "qd": [0.0] * N_DOF}
     with middleman(tmp_path, BATCH_TOML, clock="lockstep", seed=seed) as (proc, eps):
         with link.open_session([], eps, mode="client") as session:
             sites = FakeSites(session, keys)
@@ -396,26 +396,29 @@ def test_lockstep_batches_are_decided_row_by_row(tmp_path: Path) -> None:
                 sites.handshake()
 
                 def send_batch(seq0: int, rows: int, bad: int | None = None) -> None:
-                    b = wire.SampleBatcher(run=RUN, token=TOKEN, src="master", n=N_DOF)
+                    b = samples.SampleBatcher(run=RUN, token=TOKEN, src="master", n=N_DOF,
+                                              x_names=("E",))
                     for j in range(seq0, seq0 + rows):
                         q, qd = rng.normal(size=N_DOF), rng.normal(size=N_DOF)
+                        e = np.array([float(j)])
                         if j == bad:
                             q[0] = np.inf
-                        sent.setdefault(j, (q, qd))  # what a stale resend carries is dropped
-                        b.add(j, j * dt, q, qd)
+                        sent.setdefault(j, (q, qd, e))  # what a stale resend carries is dropped
+                        b.add(j, j * dt, q, qd, {"E": e})
                     sites.tx[d].put(b.encode())
 
-                def answer() -> wire.DeliverColumns:
+                def answer() -> samples.DeliverColumns:
                     buf = sites.rx[d].get(10.0)
                     assert buf is not None, "no delivers"
-                    m = wire.decode_deliver_columns(buf, run=RUN, token=TOKEN, n=N_DOF,
-                                                    src="master")
-                    assert isinstance(m, wire.DeliverColumns), m
+                    m = samples.decode_delivers(buf, run=RUN, token=TOKEN, n=N_DOF,
+                                                src="master")
+                    assert isinstance(m, samples.DeliverColumns), m
                     return m
 
                 send_batch(0, 10, bad=3)
                 first = answer()
                 send_batch(5, 4)  # all stale: no answer, counted
+                sites.tx[d].put(msgpack.packb(v1_sample))  # version 1: counted, no answer
                 send_batch(10, 10)
                 second = answer()
                 publish_stop(session, keys)
@@ -426,14 +429,16 @@ def test_lockstep_batches_are_decided_row_by_row(tmp_path: Path) -> None:
     got = [first, second]
     for m, last in zip(got, (9, 19), strict=True):
         assert m.horizon == last + replica.min_ticks
-    rows = [(s, rt, x, q, qd) for m in got for s, rt, x, q, qd in
-            zip(m.seq, m.release_tick or [], m.delay_s, m.q, m.qd, strict=True)]
+    rows = [(s, rt, x, q, qd, e) for m in got for s, rt, x, q, qd, e in
+            zip(m.seq, m.release_tick or [], m.delay_s, m.q, m.qd, m.x["E"], strict=True)]
     expect = []
     for j in [j for j in range(20) if j != 3]:
         for x in replica.decide(j, j * dt):
             expect.append((j, j + ticks(x, dt), x))
-    assert [(s, rt, x) for s, rt, x, _, _ in rows] == expect
-    for s, _, _, q, qd in rows:
+    assert [(s, rt, x) for s, rt, x, _, _, _ in rows] == expect
+    assert len(rows) > len({r[0] for r in rows})  # some row was duplicated (seeded)
+    for s, _, _, q, qd, e in rows:
         assert q.tobytes() == sent[s][0].tobytes() and qd.tobytes() == sent[s][1].tobytes()
+        assert e.tolist() == [float(s)]
     assert stats["received"] == 19
-    assert stats["rejected"] == {"non_finite": 1, "stale_seq": 4}
+    assert stats["rejected"] == {"non_finite": 1, "stale_seq": 4, "bad_version": 1}

@@ -15,10 +15,11 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from helpers import ROOT, SCENARIOS, run_summary, teleop
 
-from teleop.net import link, wire
+from teleop.net import link, samples, wire
 from teleop.procs import module_pid, run_processes
 
 DEMO = SCENARIOS / "demo.toml"
@@ -57,22 +58,49 @@ def wait_running(run_id: str, timeout: float = 60.0) -> None:
 
 
 def garbage_payloads(rng: random.Random, run_id: str) -> list[bytes]:
-    """Random bytes, wrong schemas, NaN, wrong lengths, and well-formed messages of this run
-    with a guessed token (an outsider knows the run id from the key, never the token)."""
+    """Random bytes, wrong schemas, NaN, wrong lengths, malformed batches both ways, messages
+    of version 1, and well-formed messages of this run with a guessed token (an outsider knows
+    the run id from the key, never the token)."""
     n = 2
-    good = wire.encode_sample_values(run=run_id, token="guess", src="master", seq=1, t=0.0,
-                                     q=[0.0] * n, qd=[0.0] * n)
-    base = msgpack.unpackb(good)
+    rows = 4
+    q = np.zeros((rows, n))
+    good = samples.encode_samples(run=run_id, token="guess", src="master", seq0=1,
+                                  t=[0.001 * i for i in range(rows)], q=q, qd=q)
+    down = samples.encode_delivers(run=run_id, token="guess", src="master", seq=[1, 2],
+                                   t=[0.0, 0.001], release_tick=[5, 6], delay_s=[0.0, 0.0],
+                                   q=q[:2], qd=q[:2], horizon=10**6)
     out = [rng.randbytes(rng.randint(0, 64)), b"", b"\xc1", msgpack.packb([1, 2, 3]),
-           msgpack.packb({"v": 99}), good]
-    for mut in ({"v": 2}, {"q": [float("nan")] * n}, {"q": [0.0] * (n + 1)}, {"seq": -1},
-                {"tok": "wrong"}, {"run": "other"}, {"t": 1e9}, {"q": "x"}):
-        d = dict(base)
-        d.update(mut)
-        out.append(msgpack.packb(d))
+           msgpack.packb({"v": 99}), good, down]
+    nan = q.copy()
+    nan[1, 0] = float("nan")
+    for base, muts in (
+        (msgpack.unpackb(good), [
+            {"v": 1}, {"q": nan.tobytes()}, {"q": bytes(8 * n * rows + 3)}, {"seq0": -1},
+            {"t": []}, {"t": [0.0] * 5000}, {"x": {"E": bytes(8)}}, {"x": [1]},
+            {"tok": "wrong"}, {"run": "other"}, {"t": [1e9] * rows}, {"q": "x"},
+            {"kind": "sample"}, {"src": "netem"}]),
+        (msgpack.unpackb(down), [
+            {"v": 1}, {"horizon": -7}, {"seq": [1]}, {"release_tick": [-1, 2]},
+            {"delay_s": [float("inf"), 0.0]}, {"qd": b""}, {"kind": "deliver"}]),
+    ):
+        for mut in muts:
+            d = dict(base)
+            d.update(mut)
+            out.append(msgpack.packb(d))
+    # version 1's four sample formats
+    v1 = {"v": 1, "run": run_id, "tok": "guess", "src": "master"}
+    v1_sample = msgpack.packb({**v1, "kind": "sample", "seq": 1, "t": 0.0, "q": [0.0] * n,
+                               "qd": [0.0] * n})
+    out += [v1_sample,
+            msgpack.packb({**v1, "kind": "samples", "seq0": 1, "t": [0.0], "q": bytes(8 * n),
+                           "qd": bytes(8 * n)}),
+            msgpack.packb({"v": 1, "kind": "deliver", "run": run_id, "tok": "guess",
+                           "samples": [{"sample": v1_sample, "release_tick": 5,
+                                        "delay_s": 0.0}], "horizon": 10**6}),
+            msgpack.packb({**v1, "kind": "delivers", "seq": [1], "t": [0.0],
+                           "release_tick": [5], "delay_s": [0.0], "q": bytes(8 * n),
+                           "qd": bytes(8 * n), "horizon": 10**6})]
     out.append(wire.encode_stop(run=run_id, token="guess", reason="forged"))
-    out.append(wire.encode_deliver(run=run_id, token="guess", samples=[(good, 5, 0.0)],
-                                   horizon=10**6))
     return out
 
 
@@ -129,7 +157,8 @@ def test_garbage_on_every_key_changes_nothing(tmp_path):
     total = sum(sum(r.values()) for r in rej.values())
     assert total > 100, rej
     reasons = set().union(*[set(r) for r in rej.values()])
-    assert {"not_msgpack", "bad_token"} <= reasons, reasons
+    # version 1 messages are refused as such (the version is checked before the token)
+    assert {"not_msgpack", "bad_token", "bad_version", "bad_schema"} <= reasons, reasons
 
 
 @pytest.mark.slow

@@ -291,10 +291,9 @@ def _payload(env: dict[str, Any], rows: int, n: int | None, now_s: float | None,
         if isinstance(col, Reject):
             return col
         x[k] = col
-    # The usual case, every value finite, in one sum per column: a sum of values one of which
-    # is NaN or infinite is never finite (a finite overflow only sends us down the row check).
+    # the usual case, every value finite, in one check per column; rows only when it fails
     cols = [q, qd, *x.values()]
-    if all(math.isfinite(c.sum()) for c in cols):
+    if all(np.isfinite(c).all() for c in cols):
         reason: list[RejectReason | None] = [None] * rows
     else:
         finite = np.logical_and.reduce([np.isfinite(c).all(axis=1) for c in cols])
