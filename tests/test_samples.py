@@ -8,9 +8,9 @@ import math
 from collections import Counter
 from typing import Any
 
-import msgpack
 import numpy as np
 import pytest
+from test_wire import pack, reason
 
 from teleop.control.base import Remote
 from teleop.net import samples, wire
@@ -21,17 +21,6 @@ RUN = "run-1"
 TOK = "secret"
 N = 7
 _DROP = object()
-
-
-def pack(m: Any) -> bytes:
-    out = msgpack.packb(m, use_bin_type=True)
-    assert isinstance(out, bytes)
-    return out
-
-
-def reason(x: object) -> str:
-    assert isinstance(x, wire.Reject), x
-    return x.reason
 
 
 def rows_of(rows: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

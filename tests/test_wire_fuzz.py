@@ -144,6 +144,15 @@ def check_rows(reason: list[wire.RejectReason | None], t: list[float], q: np.nda
         assert reason[i] == want, (i, reason[i], want)
 
 
+def accepted(what: str, got: object) -> bool:
+    """A reject names a known reason, and is never the answer to a valid message."""
+    if isinstance(got, wire.Reject):
+        assert got.reason in wire.REJECT_REASONS
+        assert what != "valid", got
+        return False
+    return True
+
+
 @pytest.mark.slow
 @FUZZ
 @given(payloads("samples"))
@@ -151,9 +160,7 @@ def test_fuzz_decode_samples(case: tuple[str, bytes]) -> None:
     what, buf = case
     m = samples.decode_samples(buf, run=RUN, token=TOK, n=N, src="master", now_s=NOW_S,
                                future_tolerance_s=TOL_S)
-    if isinstance(m, wire.Reject):
-        assert m.reason in wire.REJECT_REASONS
-        assert what != "valid", m
+    if not accepted(what, m):
         return
     assert isinstance(m, samples.SampleBatch)
     assert 1 <= len(m) <= samples.MAX_BATCH_ROWS and 0 <= m.seq0 < wire.MAX_SEQ - len(m)
@@ -163,7 +170,7 @@ def test_fuzz_decode_samples(case: tuple[str, bytes]) -> None:
         assert m.seq0 == obj["seq0"] and m.t == obj["t"] and m.q.tobytes() == obj["q"]
     inbox = samples.Inbox(run=RUN, token=TOK, n=N, src="master")
     verdicts = inbox.admit(m)
-    assert [v for v in verdicts if v is None].__len__() == inbox.accepted
+    assert verdicts.count(None) == inbox.accepted
     assert sum(inbox.rejects.values()) + inbox.accepted == len(m)
 
 
@@ -174,9 +181,7 @@ def test_fuzz_decode_delivers(case: tuple[str, bytes]) -> None:
     what, buf = case
     d = samples.decode_delivers(buf, run=RUN, token=TOK, n=N, src="master", now_s=NOW_S,
                                 future_tolerance_s=TOL_S)
-    if isinstance(d, wire.Reject):
-        assert d.reason in wire.REJECT_REASONS
-        assert what != "valid", d
+    if not accepted(what, d):
         return
     assert isinstance(d, samples.DeliverColumns)
     rows = len(d)

@@ -201,12 +201,10 @@ def decode_samples(
     same for both); `src`: the role this stream must carry (None: either); `now_s`: the
     receiver's clock in the time base of `t` (None skips the `future_time` check). Sequence
     checks need state: pass the result through an `Inbox`."""
-    env = open_message(buf, "samples", _SAMPLES_KEYS, run=run, token=token)
-    if isinstance(env, Reject):
-        return env
-    s = _src_field(env["src"], src)
-    if isinstance(s, Reject):
-        return s
+    opened = _open(buf, "samples", _SAMPLES_KEYS, run, token, src)
+    if isinstance(opened, Reject):
+        return opened
+    env, s = opened
     t = env["t"]
     if type(t) is not list:
         return Reject("bad_schema", "t column is not a list")
@@ -232,12 +230,10 @@ def decode_delivers(
 ) -> DeliverColumns | Reject:
     """What the middleman delivers to a site (`src`: the sending site's role); the arguments
     as in `decode_samples`."""
-    env = open_message(buf, "delivers", _DELIVERS_KEYS, run=run, token=token)
-    if isinstance(env, Reject):
-        return env
-    s = _src_field(env["src"], src)
-    if isinstance(s, Reject):
-        return s
+    opened = _open(buf, "delivers", _DELIVERS_KEYS, run, token, src)
+    if isinstance(opened, Reject):
+        return opened
+    env, s = opened
     horizon = env["horizon"]
     if horizon is not None and (not is_int(horizon) or not -1 <= horizon < MAX_SEQ):
         return Reject("bad_schema", f"horizon {horizon!r:.40}")
@@ -336,12 +332,18 @@ def _float_column(x: object, rows: int, name: str) -> list[float] | Reject:
     return [float(e) for e in x]
 
 
-def _src_field(s: object, src: str | None) -> Site | Reject:
+def _open(buf: Buffer, kind: str, keys: frozenset[str], run: str, token: str,
+          src: str | None) -> tuple[dict[str, Any], Site] | Reject:
+    """The envelope, kind and keys of one sample message, and its sending site."""
+    env = open_message(buf, kind, keys, run=run, token=token)
+    if isinstance(env, Reject):
+        return env
+    s = env["src"]
     if s not in SITES:
         return Reject("bad_schema", f"src {s!r:.40}")
     if src is not None and s != src:
         return Reject("bad_schema", f"src {s!r} on a {src!r} stream")
-    return s
+    return env, s
 
 
 # ------------------------------------------------------------------------------------------------

@@ -178,13 +178,18 @@ def check_envelope(obj: object, run: str, token: str) -> dict[str, Any] | Reject
     return obj
 
 
-def open_message(buf: object, kind: str, keys: frozenset[str], *, run: str, token: str
-                 ) -> dict[str, Any] | Reject:
-    """Unpack, check the envelope, the kind and the exact key set of one message."""
+def open_envelope(buf: object, *, run: str, token: str) -> dict[str, Any] | Reject:
+    """Unpack one message and check its envelope."""
     obj = unpack(buf)
     if isinstance(obj, Reject):
         return obj
-    env = check_envelope(obj, run, token)
+    return check_envelope(obj, run, token)
+
+
+def open_message(buf: object, kind: str, keys: frozenset[str], *, run: str, token: str
+                 ) -> dict[str, Any] | Reject:
+    """`open_envelope`, then the kind and the exact key set of one message."""
+    env = open_envelope(buf, run=run, token=token)
     if isinstance(env, Reject):
         return env
     if env["kind"] != kind:
@@ -325,10 +330,7 @@ _ENVELOPE_KEYS: Final = frozenset({"v", "kind", "run", "tok"})
 
 def decode_control(buf: Buffer, *, run: str, token: str) -> Control | Reject:
     """Decode any non-sample message: hello, start, stop, ping, pong, netrec, netstats."""
-    obj = unpack(buf)
-    if isinstance(obj, Reject):
-        return obj
-    env = check_envelope(obj, run, token)
+    env = open_envelope(buf, run=run, token=token)
     if isinstance(env, Reject):
         return env
     kind = env["kind"]
