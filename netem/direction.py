@@ -152,19 +152,15 @@ class DirectionLink:
         self.pub_net.close()
 
 
-def _columns(b: samples.SampleBatch, idx: list[int]) -> dict[str, bytes]:
-    """The bin columns (q, qd, x.*) of rows `idx` of a batch, as float64 LE bytes."""
-    n = len(b)
-    return {k: samples.take_rows(raw, n, idx) for k, raw in b.raw.items()}
-
-
 def _delivers(d: DirectionLink, b: samples.SampleBatch, idx: list[int], seqs: list[int],
               release_tick: list[int] | None, delays: list[float], horizon: int | None) -> bytes:
-    cols = _columns(b, idx)
+    """The copies of rows `idx` of a batch (their values forwarded as float64 LE bytes)."""
+    n = len(b)
     return samples.encode_delivers(
         run=d.run_id, token=d.token, src=d.src, seq=seqs, t=[b.t[i] for i in idx],
-        release_tick=release_tick, delay_s=delays, q=cols.pop("q"), qd=cols.pop("qd"),
-        x={k[2:]: v for k, v in cols.items()}, horizon=horizon,
+        release_tick=release_tick, delay_s=delays, q=samples.take_rows(b.q_raw, n, idx),
+        qd=samples.take_rows(b.qd_raw, n, idx), horizon=horizon,
+        x={k: samples.take_rows(v, n, idx) for k, v in b.x_raw.items()},
     )
 
 

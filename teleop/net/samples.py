@@ -35,10 +35,10 @@ import numpy.typing as npt
 from teleop.net.roles import SITES, Site
 from teleop.net.wire import (
     MAX_SEQ,
+    WIRE_VERSION,
     Buffer,
     Reject,
     RejectReason,
-    envelope,
     is_int,
     open_message,
     pack,
@@ -60,11 +60,15 @@ _DELIVERS_KEYS: Final = frozenset(
 )
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+# The two decoded messages are plain (not frozen) slotted classes: a frozen dataclass pays a
+# `object.__setattr__` per field, ~0.3 us each, on the path every tick's sample takes.
+
+
+@dataclass(slots=True, eq=False)
 class SampleBatch:
     """A validated `samples` message: consecutive samples of one stream, row i is seq
     `seq0 + i`. Arrays are read-only views of the received bytes; `reason[i]` is None for a
-    usable row, else why it is not (`non_finite`, `future_time`)."""
+    usable row, else why it is not (`non_finite`, `future_time`). Read-only by convention."""
 
     src: Site
     seq0: int
@@ -73,16 +77,20 @@ class SampleBatch:
     qd: FloatArray
     x: Mapping[str, FloatArray]  # name -> (rows, k)
     reason: list[RejectReason | None]
-    raw: Mapping[str, bytes] = field(repr=False)  # "q", "qd" and each x column as received
+    # the bin columns as received (forwarded as they are when every row goes on once)
+    q_raw: bytes = field(repr=False)
+    qd_raw: bytes = field(repr=False)
+    x_raw: Mapping[str, bytes] = field(repr=False)
 
     def __len__(self) -> int:
         return len(self.t)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(slots=True, eq=False)
 class DeliverColumns:
     """A validated `delivers` message, one row per copy, as columns (no object per row: the
-    lockstep hot path). `reason[i]` as in `SampleBatch`; `ok[i]` is `reason[i] is None`."""
+    lockstep hot path). `reason[i]` as in `SampleBatch`; `ok[i]` is `reason[i] is None`.
+    Read-only by convention."""
 
     src: Site
     seq: list[int]
@@ -110,10 +118,9 @@ def encode_samples(
 ) -> bytes:
     """A `samples` message from (rows, n) arrays or their float64 LE bytes (`SampleBatcher`
     builds it row by row)."""
-    obj = envelope("samples", run, token)
-    obj.update(src=src, seq0=int(seq0), t=[float(v) for v in t], q=_bin(q), qd=_bin(qd),
-               x={k: _bin(v) for k, v in x.items()})
-    return pack(obj)
+    return pack({"v": WIRE_VERSION, "kind": "samples", "run": run, "tok": token, "src": src,
+                 "seq0": int(seq0), "t": [float(v) for v in t], "q": _bin(q), "qd": _bin(qd),
+                 "x": {k: _bin(v) for k, v in x.items()} if x else {}})
 
 
 def encode_delivers(
@@ -122,23 +129,22 @@ def encode_delivers(
     qd: FloatArray | bytes, horizon: int | None, x: Mapping[str, FloatArray | bytes] = NO_X,
 ) -> bytes:
     """A `delivers` message: one row per copy; `q`, `qd` (and `x`) as in `encode_samples`."""
-    obj = envelope("delivers", run, token)
-    obj.update(src=src, seq=list(seq), t=list(t),
-               release_tick=None if release_tick is None else list(release_tick),
-               delay_s=[float(v) for v in delay_s], q=_bin(q), qd=_bin(qd),
-               x={k: _bin(v) for k, v in x.items()}, horizon=horizon)
-    return pack(obj)
+    return pack({"v": WIRE_VERSION, "kind": "delivers", "run": run, "tok": token, "src": src,
+                 "seq": list(seq), "t": [float(v) for v in t],
+                 "release_tick": None if release_tick is None else list(release_tick),
+                 "delay_s": [float(v) for v in delay_s], "q": _bin(q), "qd": _bin(qd),
+                 "x": {k: _bin(v) for k, v in x.items()} if x else {}, "horizon": horizon})
 
 
 def _bin(a: FloatArray | bytes) -> bytes:
-    if isinstance(a, bytes):
+    if type(a) is bytes:
         return a
-    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+    return np.asarray(a, dtype="<f8").tobytes()  # tobytes is C order whatever the layout
 
 
 def take_rows(raw: bytes, rows: int, idx: Sequence[int]) -> bytes:
     """The rows `idx` (in that order, repeats allowed) of a bin column of `rows` rows."""
-    if len(idx) == rows and all(i == j for j, i in enumerate(idx)):
+    if len(idx) == rows and idx == list(range(rows)):
         return raw  # every row once, in order: forwarded as it came
     w = len(raw) // rows if rows else 0
     return b"".join(raw[i * w:(i + 1) * w] for i in idx)
@@ -169,13 +175,13 @@ class SampleBatcher:
             raise ValueError(f"seq {seq} does not follow {self._seq0 + len(self._t) - 1}")
         if len(q) != self.n or len(qd) != self.n:
             raise ValueError(f"q, qd of {len(q)}, {len(qd)} values, expected {self.n}")
-        if x.keys() != self._x.keys():
+        if (x or self._x) and x.keys() != self._x.keys():
             raise ValueError(f"x columns {sorted(x)}, declared {sorted(self._x)}")
         self._t.append(float(t))
-        self._q.append(np.ascontiguousarray(q, dtype="<f8").tobytes())
-        self._qd.append(np.ascontiguousarray(qd, dtype="<f8").tobytes())
+        self._q.append(_bin(q))
+        self._qd.append(_bin(qd))
         for k, col in self._x.items():
-            col.append(np.ascontiguousarray(x[k], dtype="<f8").tobytes())
+            col.append(_bin(x[k]))
 
     def encode(self) -> bytes:
         """The batch as one `samples` message (then empty). Raises ValueError when empty."""
@@ -183,9 +189,10 @@ class SampleBatcher:
             raise ValueError("empty batch")
         out = encode_samples(run=self.run, token=self.token, src=self.src, seq0=self._seq0,
                              t=self._t, q=b"".join(self._q), qd=b"".join(self._qd),
-                             x={k: b"".join(v) for k, v in self._x.items()})
+                             x={k: b"".join(v) for k, v in self._x.items()} if self._x else NO_X)
         self._t, self._q, self._qd = [], [], []
-        self._x = {k: [] for k in self.x_names}
+        if self._x:
+            self._x = {k: [] for k in self.x_names}
         return out
 
 
@@ -218,10 +225,8 @@ def decode_samples(
     if isinstance(p, Reject):
         return p
     tf, q, qd, x, reason = p
-    raw = {"q": env["q"], "qd": env["qd"]}
-    for k, v in env["x"].items():
-        raw["x." + k] = v
-    return SampleBatch(src=s, seq0=seq0, t=tf, q=q, qd=qd, x=x, reason=reason, raw=raw)
+    return SampleBatch(src=s, seq0=seq0, t=tf, q=q, qd=qd, x=x, reason=reason,
+                       q_raw=env["q"], qd_raw=env["qd"], x_raw=env["x"])
 
 
 def decode_delivers(
@@ -238,26 +243,24 @@ def decode_delivers(
     if horizon is not None and (not is_int(horizon) or not -1 <= horizon < MAX_SEQ):
         return Reject("bad_schema", f"horizon {horizon!r:.40}")
     seqs = env["seq"]
-    if type(seqs) is not list or len(seqs) > MAX_BATCH_ROWS:
+    if not _seq_column(seqs, None) or len(seqs) > MAX_BATCH_ROWS:
         return Reject("bad_schema", "seq column")
     rows = len(seqs)
-    if not all(is_int(v) and 0 <= v < MAX_SEQ for v in seqs):
-        return Reject("bad_schema", "seq column")
     d = _float_column(env["delay_s"], rows, "delay_s")
     if isinstance(d, Reject):
         return d
     if any(v < 0.0 for v in d):
         return Reject("bad_schema", "delay_s < 0")
     rt = env["release_tick"]
-    if rt is not None and (type(rt) is not list or len(rt) != rows
-                           or not all(is_int(v) and 0 <= v < MAX_SEQ for v in rt)):
+    if rt is not None and not _seq_column(rt, rows):
         return Reject("bad_schema", "release_tick column")
     p = _payload(env, rows, n, now_s, future_tolerance_s)
     if isinstance(p, Reject):
         return p
     t, q, qd, x, reason = p
+    ok = [True] * rows if reason.count(None) == rows else [r is None for r in reason]
     return DeliverColumns(src=s, seq=seqs, t=t, release_tick=rt, delay_s=d, q=q, qd=qd, x=x,
-                          ok=[r is None for r in reason], reason=reason, horizon=horizon)
+                          ok=ok, reason=reason, horizon=horizon)
 
 
 _Payload: TypeAlias = tuple[list[float], FloatArray, FloatArray, Mapping[str, FloatArray],
@@ -288,10 +291,10 @@ def _payload(env: dict[str, Any], rows: int, n: int | None, now_s: float | None,
             return col
         x[k] = col
     # the usual case, every value finite, in one check per column; rows only when it fails
-    cols = [q, qd, *x.values()]
-    if all(np.isfinite(c).all() for c in cols):
+    if _all_finite(q) and _all_finite(qd) and (not x or all(map(_all_finite, x.values()))):
         reason: list[RejectReason | None] = [None] * rows
     else:
+        cols = [q, qd, *x.values()]
         finite = np.logical_and.reduce([np.isfinite(c).all(axis=1) for c in cols])
         reason = [None if f else "non_finite" for f in finite.tolist()]
     if now_s is not None:
@@ -300,6 +303,23 @@ def _payload(env: dict[str, Any], rows: int, n: int | None, now_s: float | None,
             if reason[i] is None and ti > limit:
                 reason[i] = "future_time"
     return t, q, qd, (x or NO_X), reason
+
+
+def _all_finite(a: FloatArray) -> bool:
+    # A few values (a one-row message: every tick in wall time and at 1 tick of lookahead)
+    # are checked faster in Python than by two numpy calls (~1 us against ~3); many by numpy.
+    if a.size <= 32:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
+
+def _seq_column(x: object, rows: int | None) -> bool:
+    """A list of `rows` (None: any number of) integers in [0, MAX_SEQ)."""
+    if type(x) is not list or (rows is not None and len(x) != rows):
+        return False
+    if not all(type(v) is int for v in x):
+        return False
+    return not x or (min(x) >= 0 and max(x) < MAX_SEQ)
 
 
 def _matrix(raw: object, rows: int, n: int | None, name: str) -> FloatArray | Reject:

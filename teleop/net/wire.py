@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import hmac
 import math
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Final, Literal, TypeAlias, get_args
@@ -134,8 +135,16 @@ def envelope(kind: str, run: str, token: str) -> dict[str, Any]:
     return {"v": WIRE_VERSION, "kind": kind, "run": run, "tok": token}
 
 
+_local = threading.local()
+
+
 def pack(obj: dict[str, Any]) -> bytes:
-    out = msgpack.packb(obj, use_bin_type=True)
+    # One Packer per thread (the middleman encodes on each direction's receive thread):
+    # `msgpack.packb` builds a new one per call, ~1.5 us of a one-row sample's ~3 us.
+    packer = getattr(_local, "packer", None)
+    if packer is None:
+        packer = _local.packer = msgpack.Packer(use_bin_type=True)
+    out = packer.pack(obj)
     assert isinstance(out, bytes)
     return out
 
