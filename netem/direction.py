@@ -32,14 +32,11 @@ Decision = tuple[int, float, list[float], list[int]]
 
 
 class Way(Protocol):
-    """How the decided rows of one message leave the middleman (the clock's part)."""
-
-    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
-               ) -> tuple[Decision, list[float]]:
-        """Row i's copies, and their release points (s or ticks) for the stats."""
+    """How the admitted rows of one message are decided and leave the middleman (the clock's
+    part): each row's copies from the channel, counted in the stats and the records."""
 
     def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
-                decisions: list[Decision]) -> None: ...
+                t_recv: float) -> None: ...
 
 
 class DirectionLink:
@@ -117,21 +114,14 @@ class DirectionLink:
             self.count_reject(self.inbox.reject(b.reason))
             return
         rows: list[int] = []
-        decisions: list[Decision] = []
-        stats, channel = self.stats, self.channel
         for i, reason in enumerate(self.inbox.admit(b)):
-            if reason is not None:
+            if reason is None:
+                rows.append(i)
+            else:
                 self.count_reject(reason)
-                continue
-            decision, points = way.decide(channel, b, i)
-            stats.received += 1
-            stats.decided(points)
-            stats.delays_s.extend(decision[2])
-            rows.append(i)
-            decisions.append(decision)
         if rows:
-            self.records.add_many(decisions, t_recv)
-            way.forward(self, b, rows, decisions)
+            self.stats.received += len(rows)
+            way.forward(self, b, rows, t_recv)
 
     def count_reject(self, reason: wire.RejectReason) -> None:
         self.stats.rejected[reason] += 1
@@ -160,7 +150,7 @@ def _delivers(d: DirectionLink, b: samples.SampleBatch, idx: list[int], seqs: li
         run=d.run_id, token=d.token, src=d.src, seq=seqs, t=[b.t[i] for i in idx],
         release_tick=release_tick, delay_s=delays, q=samples.take_rows(b.q_raw, n, idx),
         qd=samples.take_rows(b.qd_raw, n, idx), horizon=horizon,
-        x={k: samples.take_rows(v, n, idx) for k, v in b.x_raw.items()},
+        x={k: samples.take_rows(v, n, idx) for k, v in b.x_raw.items()} if b.x_raw else {},
     )
 
 
@@ -170,30 +160,32 @@ class LockstepOut:
     def __init__(self, dt_s: float) -> None:
         self.dt_s = dt_s
 
-    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
-               ) -> tuple[Decision, list[float]]:
-        dt = self.dt_s
-        seq = b.seq0 + i
-        t_send = seq * dt
-        delays = channel.decide(seq, t_send)
-        rts = [seq + ticks(x, dt) for x in delays]
-        return (seq, t_send, delays, rts), [float(r) for r in rts]
-
     def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
-                decisions: list[Decision]) -> None:
+                t_recv: float) -> None:
+        dt, channel, stats = self.dt_s, d.channel, d.stats
+        recs: list[Decision] = []
         idx: list[int] = []
         seqs: list[int] = []
         rts: list[int] = []
         delays: list[float] = []
-        for i, (seq, _t, ds, rs) in zip(rows, decisions, strict=True):
-            idx.extend([i] * len(rs))
-            seqs.extend([seq] * len(rs))
-            rts.extend(rs)
-            delays.extend(ds)
+        for i in rows:
+            seq = b.seq0 + i
+            t_send = seq * dt
+            ds = channel.decide(seq, t_send)
+            rs = [seq + ticks(x, dt) for x in ds]
+            stats.decided(rs)
+            stats.delays_s.extend(ds)
+            recs.append((seq, t_send, ds, rs))
+            if ds:
+                idx.extend([i] * len(ds))
+                seqs.extend([seq] * len(ds))
+                rts.extend(rs)
+                delays.extend(ds)
+        d.records.add_many(recs, t_recv)
         # a message whose rows were all lost still goes out (no copies): the horizon advances
-        horizon = decisions[-1][0] + d.channel.min_ticks
+        horizon = recs[-1][0] + channel.min_ticks
         d.pub_rx.put(_delivers(d, b, idx, seqs, rts, delays, horizon))
-        d.stats.released += len(idx)
+        stats.released += len(idx)
 
 
 class WallOut:
@@ -202,23 +194,27 @@ class WallOut:
     def __init__(self, release: ReleaseThread) -> None:
         self.release = release
 
-    def decide(self, channel: Channel, b: samples.SampleBatch, i: int
-               ) -> tuple[Decision, list[float]]:
-        seq = b.seq0 + i
-        t_send = b.t[i]
-        delays = channel.decide(seq, t_send)
-        return (seq, t_send, delays, []), [t_send + x for x in delays]
-
     def forward(self, d: DirectionLink, b: samples.SampleBatch, rows: list[int],
-                decisions: list[Decision]) -> None:
+                t_recv: float) -> None:
+        channel, stats = d.channel, d.stats
+        recs: list[Decision] = []
+        copies: list[tuple[int, int, float, float]] = []
+        for i in rows:
+            seq = b.seq0 + i
+            t_send = b.t[i]
+            ds = channel.decide(seq, t_send)
+            stats.decided([t_send + x for x in ds])
+            stats.delays_s.extend(ds)
+            recs.append((seq, t_send, ds, []))
+            copies.extend((i, seq, t_send, x) for x in ds)
+        d.records.add_many(recs, t_recv)
         now_ns = time.monotonic_ns()
-        for i, (seq, t_send, delays, _rts) in zip(rows, decisions, strict=True):
-            for x in delays:
-                release_ns = d.t0_ns + round((t_send + x) * 1e9)
-                if release_ns <= now_ns:
-                    d.stats.late_on_arrival += 1
-                payload = _delivers(d, b, [i], [seq], None, [x], None)
-                self.release.schedule(release_ns, d.direction, seq, payload)
+        for i, seq, t_send, x in copies:
+            release_ns = d.t0_ns + round((t_send + x) * 1e9)
+            if release_ns <= now_ns:
+                stats.late_on_arrival += 1
+            payload = _delivers(d, b, [i], [seq], None, [x], None)
+            self.release.schedule(release_ns, d.direction, seq, payload)
 
 
 def make_way(lockstep: bool, dt_s: float, release: ReleaseThread | None) -> Way:

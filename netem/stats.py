@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,7 +54,7 @@ class DirectionStats:
     release_jitter_s: list[float] = field(default_factory=list)
     _max_release: float = -math.inf
 
-    def decided(self, release_points: list[float]) -> None:
+    def decided(self, release_points: Sequence[float]) -> None:
         """Account one message whose copies are released at `release_points` (s or ticks)."""
         if not release_points:
             self.lost += 1
