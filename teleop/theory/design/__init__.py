@@ -17,7 +17,6 @@ from teleop.theory.design.search import (
     Design,
     best_r_A,
     certificate_inputs,
-    certify_design,
     design,
     gains_from_scalars,
     min_rate_for,
@@ -26,6 +25,6 @@ from teleop.theory.design.search import (
 
 __all__ = [
     "MARGIN_CONDITIONS", "PARAM_NAMES", "Design", "DesignSpec", "Evaluation", "Relaxation",
-    "best_r_A", "certificate_inputs", "certify_design", "design", "evaluate",
+    "best_r_A", "certificate_inputs", "design", "evaluate",
     "gains_from_scalars", "min_rate_for", "min_torque_bound", "relaxation",
 ]

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.optimize import NonlinearConstraint, differential_evolution
 
 from teleop.net.roles import SITES, Site
-from teleop.theory.certificate import Certificate, CertificateInputs, certify
+from teleop.theory.certificate import CertificateInputs
 from teleop.theory.constants import RobotConstants
 from teleop.theory.design.problem import (
     _SAFETY,
@@ -80,10 +80,6 @@ def certificate_inputs(spec: DesignSpec, n: int) -> CertificateInputs:
         tau_h_max=spec.tau_h_max, tau_e_max=spec.tau_e_max,
         q0={"master": np.zeros(n), "slave": np.zeros(n)}, dt_s=spec.dt_s,
         qdot_max={"master": spec.qdot_max, "slave": spec.qdot_max})
-
-
-def certify_design(d: Design, n: int) -> Certificate:
-    return certify(d.to_gains(n), certificate_inputs(d.spec, n))
 
 
 def design(spec: DesignSpec, *, seed: int = 0) -> Design:
