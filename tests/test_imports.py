@@ -105,3 +105,24 @@ def test_a_process_entry_point_loads_neither_the_cli_nor_the_lab(entry):
                        timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip() == "", f"{entry} loads {p.stdout.strip()}"
+
+
+def test_planning_a_run_does_not_load_scipy_optimize():
+    """Start-up: scipy.optimize costs 0.3-1.3 s of a process's start on this machine; a site and
+    the launcher plan a run with the constants from the cache and must not import it (only the
+    design, a constants cache miss and r_lin need it)."""
+    from teleop.plan import make_plan
+    from teleop.scenario import load_scenario
+
+    make_plan(load_scenario(ROOT / "scenarios" / "demo.toml"))  # the constants in the cache
+    code = ("import sys\n"
+            "from teleop.plan import make_plan\n"
+            "from teleop.scenario import load_scenario\n"
+            "import teleop.site.process, master_site.__main__, slave_site.__main__\n"
+            "import netem.__main__\n"
+            "make_plan(load_scenario('scenarios/demo.toml'))\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('scipy.optimize'))))\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip() == "", f"planning loads {p.stdout.strip()}"

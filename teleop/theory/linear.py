@@ -21,7 +21,6 @@ from collections.abc import Mapping
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import minimize_scalar
 
 from teleop.net.roles import SITES, Site, other
 from teleop.theory.gains import Gains
@@ -235,6 +234,10 @@ def _refine(g: Gains, M: Mapping[Site, Arr], omega: Arr, f: int, d_m: float, d_s
 
     best, w = max((at_grid, float(omega[f])), (float(a[k]), float(fine[k])))
     if hi_k > lo_k:
+        # imported here: scipy.optimize costs ~0.3-1.3 s of every process's start-up, and only
+        # r_lin (computed on first use, never by a site) needs it
+        from scipy.optimize import minimize_scalar
+
         r = minimize_scalar(neg, bounds=(lo_k, hi_k), method="bounded",
                             options={"xatol": 1e-7})
         if -float(r.fun) > best:
