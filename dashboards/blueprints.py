@@ -1,11 +1,11 @@
 """The dashboards: Rerun blueprints as code, over the entity paths of ``teleop.recording.entities``.
 
 ``tracking`` (the default): both robots in 3D, joint and proxy positions, the error norm inside
-the S_I / S_A bands with the envelope (the paper's radii as printed are there but hidden: toggle
-them in the blueprint panel). ``stability``: V(t) under its bound, age at use against dbar, the
-external torques against their bounds, control torques and saturation. ``network``: the added
-delay per message, its histogram, loss/duplicate/reorder/reject counts. ``timing``: tick period
-against dt, overruns.
+the S_I / S_A bands with the envelope, at their tight radii (the paper's radii as printed are
+there but hidden: toggle them in the blueprint panel). ``stability``: V(t) under its bound, age
+at use against dbar, the external torques against their bounds, control torques and saturation.
+``network``: the added delay per message, its histogram, loss/duplicate/reorder/reject counts.
+``timing``: tick period against dt, overruns.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def tracking() -> rrb.Blueprint:
         ent.site_vector("master", "q"), ent.site_vector("slave", "q"),
         ent.site_vector("master", "qh"), ent.site_vector("slave", "qh")])
     error = _series(
-        "||q_m - q_s|| in S_I / S_A (corrected; paper as printed: hidden)",
+        "||q_m - q_s|| in S_I / S_A (tight radii; paper as printed: hidden)",
         [ent.ERROR_NORM, ent.ERROR_ENVELOPE, ent.BAND_S_I, ent.BAND_S_A,
          ent.BAND_S_I_PAPER, ent.BAND_S_A_PAPER],
         overrides={ent.BAND_S_I_PAPER: rrb.EntityBehavior(visible=False),

@@ -132,7 +132,7 @@ def test_values_and_metadata_round_trip(rrd: Path, plan: Plan, view: JointView) 
             assert np.array_equal(got[k], v), (site, k)  # bit for bit: float64 survives
     band = next(c for c in _chunks(rrd)[ent.BAND_S_I] if not c.is_static).to_record_batch(
     ).column("Scalars:scalars")
-    assert band[0].as_py() == [0.0, plan.cert.r_I]
+    assert band[0].as_py() == [0.0, plan.cert.r_I_tight]  # the bands draw the tight radii
 
 
 def test_summary_from_recording_equals_live(rrd: Path, plan: Plan, view: JointView) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from teleop.observe.telemetry import Arr, JointView
+from teleop.observe.verdict import broken_premises, certified_bound_broken
 from teleop.plan import Plan
 from teleop.theory.lyapunov import V_theorem1, V_theorem2
 
@@ -87,6 +88,7 @@ def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = N
     b = bound_series(view, plan)
     tol = 1e-9
     env_ticks = int(np.sum(err > b["envelope"] * (1 + tol) + 1e-12))
+    env_tight_ticks = int(np.sum(err ** 2 > cert.w_tight * b["V_bound"] * (1 + tol) + 1e-12))
     outside_SI = int(np.sum(err > cert.r_I * (1 + tol) + 1e-12)) if math.isfinite(cert.r_I) else 0
     V_over = 0 if V is None else int(np.sum(V > b["V_bound"] * (1 + V_REL_TOL) + 1e-12))
     m, s = view.master, view.slave
@@ -111,6 +113,10 @@ def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = N
             "sampled_ok": cert.sampled_ok, "kappa": _f(cert.kappa), "V0": _f(cert.V0),
             "r_I": _f(cert.r_I), "r_A": _f(cert.r_A),
             "r_I_paper": _f(cert.r_I_paper), "r_A_paper": _f(cert.r_A_paper),
+            "r_I_tight": _f(cert.r_I_tight), "r_A_tight": _f(cert.r_A_tight),
+            "r_lin": None if cert.r_lin is None else _f(cert.r_lin),
+            "speed_ok": cert.speed_ok,
+            "drag_nms": None if cert.drag_nms is None else _f(cert.drag_nms),
         },
         "violations": {
             "envelope_ticks": env_ticks,
@@ -125,6 +131,11 @@ def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = N
             "saturated_ticks": int(np.sum(m["saturated"]) + np.sum(s["saturated"])),
             "speed_over_bound_ticks": int(np.sum(m["speed_over"]) + np.sum(s["speed_over"])),
             "joint_limit_ticks": int(np.sum(m["joint_limit"]) + np.sum(s["joint_limit"])),
+            "envelope_tight_ticks": env_tight_ticks,
+            # information, not a premise: the URDF's own per-joint limits (PyBullet no longer
+            # clamps at them, teleop.robot.arm)
+            "velocity_limit_ticks": int(np.sum(_over_urdf_speed(m, plan))
+                                        + np.sum(_over_urdf_speed(s, plan))),
         },
         "torque": {
             "tau_h_max_norm": float(np.max(m["tau_ext_norm"])) if len(t) else None,
@@ -145,7 +156,17 @@ def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = N
         "missing_ticks": view.missing_ticks,
         "trajectory_digest": digest(view),
     }
+    out["certified_bound_broken"] = certified_bound_broken(view, plan, err, V, b["V_bound"])
+    out["broken_premises"] = broken_premises(out["violations"], plan,
+                                             int(np.sum(m["hold"]) + np.sum(s["hold"])))
     return out
+
+
+def _over_urdf_speed(tr: Any, plan: Plan) -> Arr:
+    """Ticks where some joint's |q'| exceeds the URDF's velocity limit (a limit of 0: none)."""
+    lim = np.asarray(plan.robot.qdot_max, float)
+    lim = np.where(lim > 0, lim, np.inf)
+    return np.asarray(np.any(np.abs(tr["qd"]) > lim * (1 + 1e-9), axis=1))
 
 
 def _age_over(recv: Any, plan: Plan, sender: str) -> Arr:
@@ -168,6 +189,10 @@ def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
                     seed=seed)
     if safe_hold is not None:
         out["safe_hold"] = dict(safe_hold)
+        # a hold the sites report counts even where its ticks' telemetry is missing
+        held = sum(int((h or {}).get("ticks") or 0) for h in safe_hold.values())
+        if held and "safe_hold" not in out["broken_premises"]:
+            out["broken_premises"] = broken_premises(out["violations"], plan, held)
     # the sites ran every tick; the telemetry can still have gaps (a peer frozen past the
     # lease is disconnected, and what it published meanwhile is gone): say so, by how much
     out["sites_complete"] = sites_complete

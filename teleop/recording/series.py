@@ -1,6 +1,6 @@
 """The time series of a run: one site's telemetry columns with its bounds and violations
 (``log_site``), and what needs both sites on the ticks both have (``log_joint``): error norms,
-the S_I / S_A bands, the envelope, V against its bound (eq. 61).
+the S_I / S_A bands and the envelope at their tight radii, V against its bound (eq. 61).
 
 Every SiteTrace column is stored exactly once (``entities`` names where), as float64, so that
 ``teleop.recording.reader`` gives back the same columns and the same trajectory digest.
@@ -119,8 +119,10 @@ def log_joint(cols: Columns, view: JointView, plan: Any) -> None:
                     [COLORS[tr.site][0]])
     e = edges(len(tick))
     eidx = cols.index(tick[e], dt)
-    for path, r, name, col in ((ent.BAND_S_I, cert.r_I, "S_I", BAND_I),
-                               (ent.BAND_S_A, cert.r_A, "S_A", BAND_A),
+    # the bands draw the tight radii (||e||^2 <= w_tight V, docs/theory.md 4), labelled so: r_I
+    # and r_A (6/p') keep their meaning in the summary but are wider than what is proven
+    for path, r, name, col in ((ent.BAND_S_I, cert.r_I_tight, "S_I tight", BAND_I),
+                               (ent.BAND_S_A, cert.r_A_tight, "S_A tight", BAND_A),
                                (ent.BAND_S_I_PAPER, cert.r_I_paper, "S_I paper", PAPER),
                                (ent.BAND_S_A_PAPER, cert.r_A_paper, "S_A paper", PAPER)):
         if finite(r):
@@ -129,8 +131,9 @@ def log_joint(cols: Columns, view: JointView, plan: Any) -> None:
     b = bound_series(view, plan)
     V = lyapunov_series(view, plan)
     env = b["envelope"]
-    if np.all(np.isfinite(env)):
-        cols.series(ent.ERROR_ENVELOPE, idx, env, ["envelope"], [BOUND], 2.0)
+    env_tight = np.sqrt(cert.w_tight * b["V_bound"])
+    if np.all(np.isfinite(env_tight)):
+        cols.series(ent.ERROR_ENVELOPE, idx, env_tight, ["envelope (tight)"], [BOUND], 2.0)
     if V is not None:
         cols.series(ent.STABILITY_V, idx, V, ["V"], [(0, 0, 0)], 2.0)
     if np.all(np.isfinite(b["V_bound"])):
@@ -138,7 +141,9 @@ def log_joint(cols: Columns, view: JointView, plan: Any) -> None:
                     2.0)
     checks: list[tuple[str, Arr, str]] = [
         ("envelope", (err > env * (1 + _TOL) + 1e-12).astype(float),
-         "||q_m - q_s|| above the envelope")]
+         "||q_m - q_s|| above the envelope"),
+        ("envelope_tight", (err > env_tight * (1 + _TOL) + 1e-12).astype(float),
+         "||q_m - q_s|| above the tight envelope")]
     if finite(cert.r_I):
         checks.append(("outside_S_I", (err > cert.r_I * (1 + _TOL) + 1e-12).astype(float),
                        f"||q_m - q_s|| outside S_I (r_I {cert.r_I:.4g})"))
