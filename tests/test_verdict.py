@@ -4,12 +4,17 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import synthetic
 from recorded import demo_plan
 
-from teleop.observe.summary import summarize
+from teleop.cli.console import verdict
+from teleop.cli.run import run_exit_code
+from teleop.observe.summary import build_summary, summarize
+from teleop.observe.verdict import certificate_failed, certified_bound_broken
 from teleop.plan import Plan
 
 
@@ -57,3 +62,128 @@ def test_velocity_limit_ticks_count_joints_over_the_urdf_limit(plan: Plan) -> No
     qd[20, :] = 0.99 * lim  # the norm is over, no joint is: not counted
     v = summarize(synthetic.view(N, slave={"qd": qd}), plan)["violations"]
     assert v["velocity_limit_ticks"] == 3
+
+
+# --------------------------------------------------------------------------------------------
+# the verdict: certified_bound_broken, broken_premises, the exit-code rule
+# --------------------------------------------------------------------------------------------
+
+def _over_tight(plan: Plan, N: int, at: int) -> np.ndarray:
+    """An error just over the tight envelope at one tick (inside the loose one and S_I)."""
+    c = plan.cert
+    e = np.zeros(N)
+    e[at] = (1 + 1e-4) * math.sqrt(c.w_tight * c.V_bound(at * plan.dt_s))
+    return e
+
+
+def test_a_clean_certified_run_kept_its_promise(plan: Plan) -> None:
+    s = summarize(synthetic.view(100), plan)
+    assert s["certified_bound_broken"] is False and s["broken_premises"] == []
+    assert not certificate_failed(s) and run_exit_code(s) == 0
+
+
+def test_a_bound_broken_with_every_premise_held_is_the_certificates_failure(plan: Plan) -> None:
+    N = 100
+    s = summarize(_err_view(N, _over_tight(plan, N, 40)), plan)
+    assert s["violations"]["envelope_ticks"] == 0  # the tight envelope (and V's bound) broke
+    assert s["certified_bound_broken"] is True and s["broken_premises"] == []
+    assert certificate_failed(s) and run_exit_code(s) == 1
+    assert "every premise held" in verdict(s)[0] and "the envelope on 1 ticks" in verdict(s)[0]
+
+
+def test_within_the_tolerance_is_not_broken(plan: Plan) -> None:
+    """1e-6 relative: the envelope alone (V left out: an error on synthetic proxies at rest
+    breaks V's bound first, V's bound implying the envelope)."""
+    N = 100
+    c = plan.cert
+    v = synthetic.view(N)
+    Vb = c.V_bound_series(v.t)
+    env = np.sqrt(c.w_tight * Vb)
+    e = np.zeros(N)
+    e[40] = (1 + 1e-8) * env[40]  # 2e-8 over in e^2
+    assert certified_bound_broken(v, plan, e, None, Vb) is False
+    assert summarize(_err_view(N, e), plan)["violations"]["envelope_tight_ticks"] == 1  # 1e-9
+    e[40] = (1 + 1e-6) * env[40]  # 2e-6 over in e^2
+    assert certified_bound_broken(v, plan, e, None, Vb) is True
+
+
+def test_a_broken_premise_excuses_the_bound(plan: Plan) -> None:
+    N = 100
+    sc = plan.scenario.s
+    tau_h = np.zeros(N)
+    tau_h[5] = 2 * sc.operator.tau_max_nm
+    e = _over_tight(plan, N, 40)
+    v = synthetic.view(N, master={"q": np.stack([e, np.zeros(N)], axis=1),
+                                  "tau_ext_norm": tau_h})
+    s = summarize(v, plan)
+    assert s["certified_bound_broken"] is True and s["broken_premises"] == ["tau_h"]
+    assert not certificate_failed(s) and run_exit_code(s) == 0
+    assert "outside the certificate" in verdict(s)[0] and "tau_h" in verdict(s)[0]
+
+
+def test_each_premise_by_name(plan: Plan) -> None:
+    N = 50
+    one = np.zeros(N)
+    one[3] = 1.0
+    sc = plan.scenario.s
+    age = np.full(N, 0.01)
+    age[7] = plan.dbar["slave"]
+    cases = {
+        "age": {"master": {"age_s": age}},
+        "tau_e": {"slave": {"tau_ext_norm": one * 2 * sc.environment.tau_max_nm}},
+        "saturation": {"slave": {"saturated": one}},
+        "speed": {"master": {"speed_over": one}},  # the demo's sampled verdict is conditional
+        "joint_limit": {"master": {"joint_limit": one}},
+        "safe_hold": {"slave": {"hold": one}},
+    }
+    assert plan.cert.sampled_conditional
+    for name, cols in cases.items():
+        s = summarize(synthetic.view(N, **cols), plan)  # type: ignore[arg-type]
+        assert s["broken_premises"] == [name], name
+    both = synthetic.view(N, master={"joint_limit": one}, slave={"saturated": one})
+    assert summarize(both, plan)["broken_premises"] == ["saturation", "joint_limit"]
+
+
+def test_a_safe_hold_the_sites_report_is_a_premise_broken(plan: Plan) -> None:
+    """Its ticks' telemetry may be gone (a peer frozen past the lease): the sites' count says."""
+    hold = {"master": {"ticks": 12, "events": []}, "slave": {"ticks": 0, "events": []}}
+    s = build_summary(plan, synthetic.view(20), network={}, timing={}, safe_hold=hold,
+                      sites_complete=True)
+    assert s["broken_premises"] == ["safe_hold"]
+    quiet = {k: {"ticks": 0, "events": []} for k in hold}
+    assert build_summary(plan, synthetic.view(20), network={}, timing={}, safe_hold=quiet,
+                         sites_complete=True)["broken_premises"] == []
+
+
+def test_speed_is_a_bound_when_V_implies_the_premise() -> None:
+    """At 5 kHz with qdot_max 16 rad/s the demo's V bound (~15.3 rad/s) implies the sampled
+    check's speed premise: a speed over qdot_max then breaks a certified bound."""
+    p = demo_plan(**{"robot.qdot_max_rad_s": 16.0, "run.control_rate_hz": 5000})
+    assert p.cert.speed_ok is True and p.cert.feasible and p.cert.sampled_ok
+    N = 50
+    qd = np.zeros((N, 2))
+    qd[9] = [17.0, 0.0]
+    s = summarize(synthetic.view(N, dt_s=p.dt_s, slave={"qd": qd, "speed_over": qd[:, 0] > 16}),
+                  p)
+    assert s["violations"]["speed_over_bound_ticks"] == 1
+    assert s["certified_bound_broken"] is True and s["broken_premises"] == []
+    assert run_exit_code(s) == 1 and "the speed bound on 1 ticks" in verdict(s)[0]
+
+
+def test_an_uncertified_run_promised_nothing() -> None:
+    N = 30
+    for p in (demo_plan(**{"network.delay_max_s": 2.0}),  # Theorem 2 fails: --allow-uncertified
+              demo_plan(**{"controller.type": "p+d"})):  # a baseline: no certificate at all
+        s = summarize(_err_view(N, np.full(N, 10.0)), p)
+        assert s["certified_bound_broken"] is None
+        assert not certificate_failed(s) and run_exit_code(s) == 0
+        assert any("not certified" in w for w in verdict(s))
+
+
+def test_the_sweep_records_a_failed_certificate_as_a_result() -> None:
+    """teleop sweep's judgement of a cell's exit: 1 with a summary that says the certificate
+    failed is a finished cell (status ok), 1 otherwise a failure (teleop.lab.runner)."""
+    failed = {"certified_bound_broken": True, "broken_premises": []}
+    excused = {"certified_bound_broken": True, "broken_premises": ["age"]}
+    assert certificate_failed(failed) and not certificate_failed(excused)
+    assert not certificate_failed({"certified_bound_broken": None, "broken_premises": []})

@@ -24,7 +24,14 @@ from typing import Any
 from teleop.cli.sinks import add_recording_args, finish_recording, hand_over, make_recorder
 from teleop.errors import ConfigError, PeerLost
 from teleop.flags import add_scenario_args, apply_zenoh_config, load_plan, scenario_args_of
-from teleop.lifecycle import EXIT_CONFIG, EXIT_INT, EXIT_OK, EXIT_PEER, wait_ready_file
+from teleop.lifecycle import (
+    EXIT_CONFIG,
+    EXIT_FAIL,
+    EXIT_INT,
+    EXIT_OK,
+    EXIT_PEER,
+    wait_ready_file,
+)
 
 CHILD_READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.5
@@ -187,6 +194,19 @@ def cmd_run(a: argparse.Namespace) -> int:
     if not summary.get("complete", True):
         print(f"teleop: the summary is partial: {summary['telemetry_missing_ticks']} ticks of "
               "telemetry are missing", file=sys.stderr)
+    return run_exit_code(summary)
+
+
+def run_exit_code(summary: dict[str, Any]) -> int:
+    """Of a run that finished with its summary (a lost peer, 3, and an interrupt, 130, are
+    decided before): 1 when a certified bound broke with every premise held (the certificate
+    itself was wrong), else 0. A bound broken with a premise broken is the run's, not the
+    certificate's: it is said on the console, the exit stays 0."""
+    from teleop.observe.verdict import certificate_failed
+
+    if certificate_failed(summary):
+        print("teleop: a certified bound broke with every premise held", file=sys.stderr)
+        return EXIT_FAIL
     return EXIT_OK
 
 

@@ -32,6 +32,7 @@ from teleop.lab.dotted import copy_data, set_dotted, to_toml
 from teleop.lab.metrics import analyse
 from teleop.lab.results import Results, git_state
 from teleop.lab.spec import SweepSpec
+from teleop.observe.verdict import certificate_failed
 from teleop.site.clock import LOCKSTEP_SPIN_ENV
 
 
@@ -100,9 +101,12 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
             out["summary"] = json.loads(summ.read_text())
         if rc == 2 and "--allow-uncertified" in err_text:
             out["status"] = "refused"
-        elif "summary" in out and rc in (0, 3):
+        elif "summary" in out and (rc in (0, 3) or (rc == 1
+                                                     and certificate_failed(out["summary"]))):
+            # exit 1 with a summary that says so: the certificate failed on this run, which is
+            # a result of the sweep (what it is there to find), not a failure to run the cell
             complete = out["summary"].get("complete", True) is not False
-            out["status"] = "ok" if rc == 0 and complete else "incomplete"
+            out["status"] = "ok" if rc in (0, 1) and complete else "incomplete"
         else:
             out["status"] = "failed"
         rrd = work / "run.rrd"
