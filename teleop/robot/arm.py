@@ -52,6 +52,9 @@ DEFAULT_TORQUE_LIMIT_NM = 100.0
 # Force of the position motor that locks the non-controlled joints (fingers): large against
 # anything an arm motion asks of a 0.1 kg finger, so the lock is effectively rigid.
 LOCK_FORCE = 1000.0
+# PyBullet's joint velocity clamp, lifted from its silent default of 100 rad/s (see the
+# constructor): a speed past this is a divergence, not a motion
+MAX_JOINT_VELOCITY_RAD_S = 1e4
 GRAVITY_M_S2 = 9.81
 
 _EE_NAMES = ("ee", "ee_link", "end_effector", "tool", "tool0", "tcp", "grasptarget")
@@ -217,6 +220,12 @@ class Robot:
                 body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                 physicsClientId=cid,
             )
+        # PyBullet silently clamps every joint at 100 rad/s (FACTS.md): a runaway loop would
+        # look pinned there instead of diverging. Lift it far above any real arm; the URDF's
+        # own limits are counted in the summary (velocity_limit_ticks), not enforced.
+        for j in range(n_joints):
+            p.changeDynamics(body, j, maxJointVelocity=MAX_JOINT_VELOCITY_RAD_S,
+                             physicsClientId=cid)
         p.setJointMotorControlArray(
             body, controlled, p.VELOCITY_CONTROL, forces=[0.0] * self._n, physicsClientId=cid
         )
