@@ -4,18 +4,23 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import synthetic
+from helpers import ROOT, teleop
 from recorded import demo_plan
 
 from teleop.cli.console import verdict
 from teleop.cli.run import run_exit_code
 from teleop.observe.summary import build_summary, summarize
 from teleop.observe.verdict import certificate_failed, certified_bound_broken
-from teleop.plan import Plan
+from teleop.plan import Plan, make_plan
+from teleop.scenario import load_scenario
+from teleop.site.loop import run_single
 
 
 @pytest.fixture(scope="module")
@@ -187,3 +192,48 @@ def test_the_sweep_records_a_failed_certificate_as_a_result() -> None:
     excused = {"certified_bound_broken": True, "broken_premises": ["age"]}
     assert certificate_failed(failed) and not certificate_failed(excused)
     assert not certificate_failed({"certified_bound_broken": None, "broken_premises": []})
+
+
+# --------------------------------------------------------------------------------------------
+# real loops (in-process: teleop.site.loop.run_single), and one three-process run (slow)
+# --------------------------------------------------------------------------------------------
+
+RUNAWAY = ROOT / "tests" / "scenarios" / "runaway_certified.toml"
+
+
+def test_a_delay_over_dbar_is_the_age_premise_broken() -> None:
+    """The demo's loop with both channels held one tick past dbar: every bound it breaks is
+    excused, and the age premise is named."""
+    p = demo_plan(**{"run.duration_s": 0.3})
+    over = {s: p.dbar[s] + p.dt_s for s in ("master", "slave")}
+    s = summarize(run_single(p, delay_s=over).view, p)
+    assert s["violations"]["age_over_dbar_ticks"] > 0
+    assert "age" in s["broken_premises"] and run_exit_code(s) == 0
+    at_cap = summarize(run_single(p).view, p)  # the default: each channel at its cap
+    assert at_cap["broken_premises"] == [] and at_cap["certified_bound_broken"] is False
+
+
+def test_a_certified_runaway_breaks_its_bound_with_the_speed_premise_broken() -> None:
+    p = make_plan(load_scenario(RUNAWAY, {}))
+    assert p.cert.feasible and p.cert.sampled_ok and p.cert.speed_ok is False
+    view = run_single(p).view
+    s = summarize(view, p)
+    assert s["certified_bound_broken"] is True
+    assert s["violations"]["V_over_bound_ticks"] > 0
+    # PyBullet's 100 rad/s clamp is lifted: the runaway is seen as one
+    assert float(np.max(np.abs(view.master["qd"]))) > 100.0
+    assert s["broken_premises"][0] == "speed"  # the sampled check's premise, broken first
+    assert run_exit_code(s) == 0  # the run's fault, not the certificate's
+    assert s["violations"]["velocity_limit_ticks"] > 0
+
+
+@pytest.mark.slow
+def test_teleop_run_says_a_broken_bound_and_its_premises(tmp_path: Path) -> None:
+    """Three processes: the summary carries the verdict, the console says it in words (whole
+    through a pipe), and the exit is 0 because a premise broke."""
+    out = tmp_path / "s.json"
+    p = teleop("run", str(RUNAWAY), "--summary-json", str(out))
+    s = json.loads(out.read_text())
+    assert s["certified_bound_broken"] is True and s["broken_premises"][0] == "speed"
+    assert "a certified bound broke" in p.stdout and "outside the certificate" in p.stdout
+    assert "…" not in p.stdout.replace(s["trajectory_digest"][:16] + "…", "")
