@@ -16,6 +16,7 @@ from recorded import demo_plan
 
 from teleop.cli.console import verdict
 from teleop.cli.run import run_exit_code
+from teleop.lab.runner import cell_status
 from teleop.observe.summary import build_summary, summarize
 from teleop.observe.verdict import certificate_failed, certified_bound_broken
 from teleop.plan import Plan, make_plan
@@ -187,11 +188,15 @@ def test_an_uncertified_run_promised_nothing() -> None:
 
 def test_the_sweep_records_a_failed_certificate_as_a_result() -> None:
     """teleop sweep's judgement of a cell's exit: 1 with a summary that says the certificate
-    failed is a finished cell (status ok), 1 otherwise a failure (teleop.lab.runner)."""
-    failed = {"certified_bound_broken": True, "broken_premises": []}
-    excused = {"certified_bound_broken": True, "broken_premises": ["age"]}
-    assert certificate_failed(failed) and not certificate_failed(excused)
-    assert not certificate_failed({"certified_bound_broken": None, "broken_premises": []})
+    failed is a finished cell, 1 otherwise a failure (teleop.lab.runner)."""
+    failed = {"certified_bound_broken": True, "broken_premises": [], "complete": True}
+    excused = {"certified_bound_broken": True, "broken_premises": ["age"], "complete": True}
+    assert cell_status(1, "", failed) == "ok"
+    assert cell_status(1, "", {**failed, "complete": False}) == "incomplete"
+    assert cell_status(1, "", excused) == "failed"  # teleop run never exits 1 for that
+    assert cell_status(1, "", None) == "failed"
+    assert cell_status(0, "", excused) == "ok" and cell_status(3, "", failed) == "incomplete"
+    assert cell_status(2, "... --allow-uncertified runs it anyway", None) == "refused"
 
 
 # --------------------------------------------------------------------------------------------

@@ -61,6 +61,18 @@ def _place_files(scenario: dict[str, Any], files: Mapping[str, tuple[str, bytes]
     return s
 
 
+def cell_status(rc: int, err_text: str, summary: Mapping[str, Any] | None) -> str:
+    """How a cell's ``teleop run`` ended: refused (uncertified), ok or incomplete (a result),
+    or failed. Exit 1 with a summary that says the certificate failed (a certified bound broke
+    with every premise held) is a result of the sweep, what it is there to find."""
+    if rc == 2 and "--allow-uncertified" in err_text:
+        return "refused"
+    if summary is not None and (rc in (0, 3) or (rc == 1 and certificate_failed(summary))):
+        complete = summary.get("complete", True) is not False
+        return "ok" if rc in (0, 1) and complete else "incomplete"
+    return "failed"
+
+
 def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
     """Run one cell with ``teleop run`` in a scratch folder; return its result (plain data, the
     series as .npz bytes, the recording as bytes when kept)."""
@@ -99,16 +111,7 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
         summ = work / "summary.json"
         if summ.is_file():
             out["summary"] = json.loads(summ.read_text())
-        if rc == 2 and "--allow-uncertified" in err_text:
-            out["status"] = "refused"
-        elif "summary" in out and (rc in (0, 3) or (rc == 1
-                                                     and certificate_failed(out["summary"]))):
-            # exit 1 with a summary that says so: the certificate failed on this run, which is
-            # a result of the sweep (what it is there to find), not a failure to run the cell
-            complete = out["summary"].get("complete", True) is not False
-            out["status"] = "ok" if rc in (0, 1) and complete else "incomplete"
-        else:
-            out["status"] = "failed"
+        out["status"] = cell_status(rc, err_text, out.get("summary"))
         rrd = work / "run.rrd"
         if rrd.is_file() and out["status"] in ("ok", "incomplete"):
             try:
