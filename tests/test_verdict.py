@@ -113,6 +113,16 @@ def test_within_the_tolerance_is_not_broken(plan: Plan) -> None:
     assert certified_bound_broken(v, plan, e, None, Vb) is True
 
 
+def test_a_state_gone_non_finite_breaks_the_bounds(plan: Plan) -> None:
+    """NaN compares false with everything: counted as within a bound it would hide a run
+    that diverged to NaN (PyBullet goes on stepping NaN states without a word)."""
+    N = 50
+    q = np.zeros((N, 2))
+    q[30:, 0] = np.nan
+    s = summarize(synthetic.view(N, master={"q": q}), plan)
+    assert s["certified_bound_broken"] is True
+
+
 def test_a_broken_premise_excuses_the_bound(plan: Plan) -> None:
     N = 100
     sc = plan.scenario.s

@@ -36,7 +36,9 @@ def is_certified(plan: Plan) -> bool:
 
 
 def _over(x: Arr, bound: Arr | float) -> Arr:
-    return np.asarray(x > np.asarray(bound) * (1 + BROKEN_REL_TOL) + 1e-12)
+    """Over the bound beyond the tolerance; a value that is not a number (a state gone
+    non-finite) is over every bound, where ``x > bound`` would say it holds."""
+    return np.asarray(~(x <= np.asarray(bound) * (1 + BROKEN_REL_TOL) + 1e-12))
 
 
 def certified_bound_broken(view: JointView, plan: Plan, err: Arr, V: Arr | None,
