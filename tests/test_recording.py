@@ -142,7 +142,8 @@ def test_summary_from_recording_equals_live(rrd: Path, plan: Plan, view: JointVi
     for k, v in live["error"].items():
         assert (v is None and rec["error"][k] is None) or math.isclose(
             rec["error"][k], v, rel_tol=0, abs_tol=1e-9), k
-    for sect in ("violations", "bounds", "V", "delay"):
+    for sect in ("violations", "bounds", "V", "delay", "certified_bound_broken",
+                 "broken_premises"):
         assert rec[sect] == live[sect], sect
     assert rec["scenario"] == "demo" and rec["ticks"] == len(view.t)
     assert rec["complete"] and rec["recording"]["missing_ticks"] == 0
