@@ -123,6 +123,31 @@ def test_a_state_gone_non_finite_breaks_the_bounds(plan: Plan) -> None:
     assert s["certified_bound_broken"] is True
 
 
+def test_the_console_fits_80_columns_whole(plan: Plan) -> None:
+    """What a pipe gets (rich's 80 columns): every cell whole, the verdict in words."""
+    import io
+
+    from rich.console import Console
+
+    from teleop.cli.console import print_summary
+
+    N = 100
+    sc = plan.scenario.s
+    tau_h = np.zeros(N)
+    tau_h[5] = 2 * sc.operator.tau_max_nm
+    e = _over_tight(plan, N, 40)
+    v = synthetic.view(N, master={"q": np.stack([e, np.zeros(N)], axis=1),
+                                  "tau_ext_norm": tau_h})
+    s = build_summary(plan, v, network={}, timing={}, safe_hold=None, sites_complete=True)
+    buf = io.StringIO()
+    print_summary(s, Console(file=buf, width=80, color_system=None))
+    text = buf.getvalue()
+    assert "…" not in text.replace(s["trajectory_digest"][:16] + "…", "")
+    assert "velocity limit" in text and "envelope tight" in text and "premise tau_h" in text
+    words = " ".join(text.split())  # the sentence may wrap
+    assert "a certified bound broke" in words and "||tau_h|| over its bound (tau_h)" in words
+
+
 def test_a_broken_premise_excuses_the_bound(plan: Plan) -> None:
     N = 100
     sc = plan.scenario.s
