@@ -74,7 +74,7 @@ def print_summary(s: dict[str, Any], console: Console | None = None) -> None:
     for col in ("check", "ticks", "to the certificate"):
         vt.add_column(col)
     for k, x in v.items():
-        vt.add_row(k.replace("_ticks", "").replace("_", " "),
+        vt.add_row(k.removesuffix("_ticks").replace("_", " ").replace("S I", "S_I"),
                    ("[red]" + str(x) + "[/]") if x else "0", _role(k, b))
     con.print(vt)
     at = Table(title="age at use \\[s] (the delay the proof sees)")
