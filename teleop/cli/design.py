@@ -58,6 +58,10 @@ def register(sub: Any) -> None:
     p.add_argument("--torque-max", type=float, metavar="NM", default=None,
                    help="per-joint actuator limit: the certified torque bound plus gravity "
                         "must stay within it (also written to robot.torque_max_nm)")
+    p.add_argument("--drag-max", type=float, metavar="NMS", default=None,
+                   help="bound on drag_nms, the free-motion drag the operator feels "
+                        "(N m s/rad; docs/theory.md, section 2): r_A is minimised subject "
+                        "to it (default: no bound, the stiffest proxy)")
     p.add_argument("--target-r-a", type=float, metavar="RAD", default=None,
                    help="also report the lowest control rate at which r_A reaches this")
     p.add_argument("--eps", type=float, default=1e-4,
@@ -65,8 +69,9 @@ def register(sub: Any) -> None:
                         "(larger: milder proxy gains; default 1e-4)")
     p.add_argument("--margin", type=float, default=1e-3,
                    help="relative margin on every Theorem 2 condition (default 1e-3)")
-    p.add_argument("--sampled-margin", type=float, default=1e-3,
-                   help="sampled-loop value <= 2 (1 - this) (default 1e-3)")
+    p.add_argument("--sampled-margin", type=float, default=0.02,
+                   help="sampled-loop value <= 2 (1 - this), relative (default 0.02: "
+                        "value <= 1.96)")
     p.add_argument("--seed", type=int, default=0, help="seed of the global search")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", metavar="SCENARIO.toml", default=None,
@@ -91,6 +96,7 @@ def _check_args(a: argparse.Namespace) -> None:
     _positive("--qdot-max", a.qdot_max)
     _positive("--torque-max", a.torque_max)
     _positive("--target-r-a", a.target_r_a)
+    _positive("--drag-max", a.drag_max)
     if a.tau_h == 0 and a.tau_e == 0:
         raise ConfigError("--tau-h and --tau-e are both 0: r_A = 0 for any gains; "
                           "give the bounds of the operator and environment torques")
@@ -132,6 +138,8 @@ def scenario_text(d: Design, urdf: str, *, note: str = "") -> str:
         f"# minimising r_A = {d.r_A!r} rad (supremum {d.relaxation.r_A!r} rad).",
         "# K0 is left out: its default sigma lambda2 + omega + psi lambda2/2 is what was designed.",
     ]
+    if s.drag_max_nms is not None:
+        lines.append(f"# subject to drag_nms <= {float(s.drag_max_nms)!r} N m s/rad.")
     if note:
         lines.append(f"# {note}")
     lines += ["", "[run]", f"control_rate_hz = {float(s.rate_hz)!r}", "", "[robot]",
@@ -168,7 +176,7 @@ def cmd_design(a: argparse.Namespace) -> int:
     spec = DesignSpec(constants=k, dbar_s=a.delay_max, tau_h_max=a.tau_h, tau_e_max=a.tau_e,
                       rate_hz=a.rate, qdot_max=vbar, torque_max_nm=a.torque_max,
                       gravity_max_nm=g_max, margin=a.margin, sampled_margin=a.sampled_margin,
-                      eps=a.eps)
+                      eps=a.eps, drag_max_nms=a.drag_max)
     try:
         d = design(spec, seed=a.seed)
     except ValueError as e:
@@ -178,6 +186,7 @@ def cmd_design(a: argparse.Namespace) -> int:
         "feasible": d.feasible, "robot": robot_name, "urdf": urdf, "n": n,
         "rate_hz": a.rate, "dbar_s": a.delay_max, "tau_h_max_nm": a.tau_h,
         "tau_e_max_nm": a.tau_e, "qdot_max_rad_s": vbar, "torque_max_nm": a.torque_max,
+        "drag_max_nms": a.drag_max,
         "gravity_max_nm": g_max if a.torque_max is not None else None,
         "constants": k.to_dict(), "margin": a.margin, "sampled_limit": spec.sampled_limit,
         "eps": a.eps, "message": d.message, "binding": d.binding,

@@ -131,8 +131,11 @@ class DesignSpec:
     torque_max_nm: float | None = None  # per-joint actuator limit (a constraint, see module doc)
     gravity_max_nm: float = 0.0  # bound on |g_j(q)| over the joint box (for torque_max_nm)
     margin: float = 1e-3  # relative margin on Pbar, W, Ktil, Dbar, Dtil
-    sampled_margin: float = 1e-3  # sampled value <= 2 (1 - sampled_margin)
+    # sampled value <= 2 (1 - sampled_margin): relative, 2 % off the edge (issue 11, item 5;
+    # THEORY.md saw divergence set in between 1.996 and 2.026 on the 2-link arm)
+    sampled_margin: float = 0.02
     eps: float = 1e-4  # accepted relative loss of p' kappa omega against the supremum
+    drag_max_nms: float | None = None  # drag_nms <= this (``drag_symmetric``); None: free
 
     @property
     def dt_s(self) -> float:
@@ -164,11 +167,15 @@ class Evaluation:
     J: Arr  # p' kappa omega
     r_A: Arr
     sampled: Arr  # the sampled-loop value (stable iff < 2)
+    drag: Arr  # drag_nms, both delays at dbar (``drag_symmetric``)
 
     def ok(self, spec: DesignSpec) -> npt.NDArray[np.bool_]:
-        """Every condition with its margin, kappa and omega positive, the sampled limit."""
+        """Every condition with its margin, kappa and omega positive, the sampled limit and
+        the drag limit when there is one."""
         good = np.asarray((self.kappa > 0) & (self.omega > 0) & (self.p_prime > 0)
                           & (self.sampled <= spec.sampled_limit))
+        if spec.drag_max_nms is not None:
+            good &= self.drag <= spec.drag_max_nms
         for k in MARGIN_CONDITIONS:
             good &= self.margins[k] >= spec.margin * self.scales[k]
         return good
@@ -178,6 +185,8 @@ class Evaluation:
         penalty for an independent search."""
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             v = np.maximum(self.sampled - spec.sampled_limit, 0.0)
+            if spec.drag_max_nms is not None:
+                v = v + np.maximum(self.drag / spec.drag_max_nms - 1.0, 0.0)
             for k in MARGIN_CONDITIONS:
                 sc = np.maximum(self.scales[k], 1e-300)
                 v = v + np.maximum(spec.margin - self.margins[k] / sc, 0.0)
@@ -230,7 +239,23 @@ def _evaluate(spec: DesignSpec, x: Arr) -> Evaluation:
     J = p_prime * kappa * om
     r_A = np.where((kappa > 0) & (om > 0) & (p_prime > 0),
                    np.sqrt(1.5 * spec.tau2 / np.where(J > 0, J, 1.0)), np.inf)
-    return Evaluation(margins, scales, K0, delta, kappa, om, p_prime, J, r_A, sampled)
+    drag = drag_symmetric(s, sh, P, Ph, D, Dh, Kh, K0, d)
+    return Evaluation(margins, scales, K0, delta, kappa, om, p_prime, J, r_A, sampled, drag)
+
+
+def drag_symmetric(sigma: Arr, sigma_hat: Arr, P: Arr, P_hat: Arr, D: Arr, D_hat: Arr,
+                   K_hat: Arr, K0: Arr, dbar: float) -> Arr:
+    """``linear.drag_per_joint`` for symmetric scalar gains with both delays at ``dbar``,
+    vectorised over designs (the tests check that the two agree):
+
+        (K0 + D) + (1 + sigma K0/P) [2 A + 2 Ph dbar + P (K0 + D)/(sigma K0 + P)],
+        A = (K_hat + D_hat)/(sigma_hat K_hat + 1)   (docs/theory.md, section 2).
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        A = (K_hat + D_hat) / (sigma_hat * K_hat + 1.0)
+        slave = P * (K0 + D) / (sigma * K0 + P)
+        return np.asarray(K0 + D + (1.0 + sigma * K0 / P) * (2.0 * A + 2.0 * P_hat * dbar
+                                                             + slave), float)
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,10 +289,13 @@ class _Robot:
 
 
 def _robot_side(spec: DesignSpec, sigma: Arr, P: Arr, mu: Arr, kappa: Arr,
-                inv_z: Arr | float) -> _Robot:
+                inv_z: Arr | float, omega_frac: Arr | float = 1.0) -> _Robot:
     """D at its Dbar minimum, omega from the sampled budget, alpha and the torque bound.
 
-    ``inv_z`` is sigma_hat/zeta (0 in the relaxation).
+    ``inv_z`` is sigma_hat/zeta (0 in the relaxation). ``omega_frac`` in (0, 1] takes that
+    fraction of the budget's omega: without a drag limit the whole budget is best (J is linear
+    in omega), with one K0 (so omega) is traded against the drag. The sampled value is linear
+    in K0, so any fraction keeps it within the limit.
     """
     k = spec.constants
     lam1, lam2, c = k.lambda1, k.lambda2, k.c
@@ -280,6 +308,9 @@ def _robot_side(spec: DesignSpec, sigma: Arr, P: Arr, mu: Arr, kappa: Arr,
     K0 = (limit - (3.0 * sigma * c * v * v + D) * h - (P + sigma * sigma * c * v * v) * h2) \
         / (h + sigma * h2)
     omega = K0 - sigma * lam2 - kappa * lam2 / 2.0
+    if not (isinstance(omega_frac, float) and omega_frac == 1.0):
+        omega = omega * omega_frac
+        K0 = sigma * lam2 + omega + kappa * lam2 / 2.0
     with np.errstate(invalid="ignore", divide="ignore"):
         Vbar = spec.tau2 / (4.0 * kappa * np.where(omega > 0, omega, 1.0))
         Kv = K0 + sigma * c * v * v

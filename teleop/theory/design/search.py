@@ -4,10 +4,11 @@ explanations, and the searches built on it (the torque floor, the minimal rate).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import NonlinearConstraint, differential_evolution
+from scipy.optimize import NonlinearConstraint, differential_evolution, minimize
 
 from teleop.net.roles import SITES, Site
 from teleop.theory.certificate import CertificateInputs
@@ -18,9 +19,18 @@ from teleop.theory.design.problem import (
     Arr,
     DesignSpec,
     _robot_side,
+    drag_symmetric,
     evaluate,
 )
-from teleop.theory.design.realize import _real_params, _real_start, _realize
+from teleop.theory.design.realize import (
+    _REAL_CONSTRAINTS,
+    _free_eval,
+    _free_params,
+    _real_bounds,
+    _real_params,
+    _real_start,
+    _realize,
+)
 from teleop.theory.design.relax import (
     Relaxation,
     _relax_bounds,
@@ -89,6 +99,8 @@ def design(spec: DesignSpec, *, seed: int = 0) -> Design:
     if not rx.feasible:
         binding, msg = _explain_infeasible(spec, rx)
         return Design(False, spec, {}, math.nan, math.inf, rx, binding, msg)
+    if spec.drag_max_nms is not None:
+        return _design_drag(spec, rx, seed)
     # the target: eps below the supremum at stage 2's own (internal, _SAFETY times larger)
     # margins, so that the safety factor itself is not counted against eps
     rx_int = _relax_solve(spec, y0=rx.y) if rx.y is not None else rx
@@ -152,6 +164,130 @@ def design(spec: DesignSpec, *, seed: int = 0) -> Design:
                   f"(supremum {rx.r_A:.6g} rad)", steps, notes)
 
 
+def _free_bounds(spec: DesignSpec, rx: Relaxation) -> list[tuple[float, float]]:
+    """Stage 2's bounds, then log sigma_hat (from 1e4 down to 1e-20 of the unit alpha/P of
+    the drag-free optimum), the logit of the omega fraction, log M_hat/lambda_1 and log of
+    K_hat over its Ktil maximiser."""
+    unit = math.log((rx.kappa / 2.0) / rx.P)
+    return [*_real_bounds(spec), (unit - 46.0, unit + 9.3), (-12.0, 12.0), (-13.8, 5.0),
+            (-12.0, 3.0)]
+
+
+def _de_slsqp(ev: Callable[[Arr], tuple[Arr, Arr]], bounds: list[tuple[float, float]],
+              seed: int) -> Arr | None:
+    """DE on ``bounds`` with the constraints of ``ev`` (vectorised: (obj, cons >= 0)), then
+    SLSQP from its four best members; the best feasible point (None if none is)."""
+    def fobj(w: Arr) -> Arr:
+        return ev(w)[0]
+
+    def fcon(w: Arr) -> Arr:
+        return ev(w)[1]
+
+    de = differential_evolution(fobj, bounds, constraints=NonlinearConstraint(fcon, 0.0, np.inf),
+                                seed=seed, popsize=20, maxiter=600, tol=1e-10, atol=0.0,
+                                polish=False, vectorized=True, updating="deferred", init="sobol")
+    pop = np.asarray(de.population, float)
+    viol = np.sum(np.maximum(-fcon(pop.T), 0.0), axis=0)
+    order = np.lexsort((np.asarray(de.population_energies, float), viol))
+    best: tuple[float, Arr] | None = None
+    for i in order[:4]:
+        for w in (_slsqp_vec(ev, pop[i], bounds), pop[i]):
+            f, c = ev(w)
+            if float(np.min(c)) >= -1e-10 and math.isfinite(float(f)) \
+                    and (best is None or float(f) < best[0]):
+                best = (float(f), w)
+    return None if best is None else best[1]
+
+
+def _slsqp_vec(ev: Callable[[Arr], tuple[Arr, Arr]], x0: Arr,
+               bounds: list[tuple[float, float]]) -> Arr:
+    """SLSQP whose forward-difference gradients take one vectorised call of ``ev`` each
+    (the point and its n neighbours as columns), not n + 1 scalar ones."""
+    n = len(x0)
+    cache: dict[bytes, tuple[Arr, Arr]] = {}
+
+    def jac(x: Arr) -> tuple[Arr, Arr]:
+        key = np.asarray(x, float).tobytes()
+        if key not in cache:
+            h = 1e-7 * np.maximum(1.0, np.abs(x))
+            X = x[:, None] + np.concatenate([np.zeros((n, 1)), np.diag(h)], axis=1)
+            f, c = ev(X)
+            cache.clear()
+            cache[key] = ((f[1:] - f[0]) / h, ((c[:, 1:] - c[:, :1]) / h[None, :]))
+        return cache[key]
+
+    r = minimize(lambda x: float(ev(x)[0]), x0, jac=lambda x: jac(x)[0], method="SLSQP",
+                 bounds=bounds, constraints=[{"type": "ineq", "fun": lambda x: ev(x)[1],
+                                              "jac": lambda x: jac(x)[1]}],
+                 options={"maxiter": 800, "ftol": 1e-13})
+    return np.asarray(r.x, float)
+
+
+def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int) -> Design:
+    """Minimise r_A subject to Theorem 2, the sampled loop, the torque limit and
+    ``drag_nms <= drag_max_nms``.
+
+    The drag-free optimum asks for an infinitely stiff proxy (sigma_hat -> 0, step 10 of the
+    problem's doc), whose drag is infinite, and for the whole sampled budget in K0, which the
+    operator feels as K0 + D. So sigma_hat and the share of the budget taken become variables
+    of stage 2, with M_hat and K_hat (which the drag-free limit fixes), and one search (DE,
+    then SLSQP) runs over all twelve. ``rx`` (the drag-free
+    supremum) still bounds the result.
+    """
+    bounds = _free_bounds(spec, rx)
+    drag_i = _REAL_CONSTRAINTS.index("drag")
+
+    def ev(w: Arr) -> tuple[Arr, Arr]:
+        return _free_eval(spec, w)
+
+    w = _de_slsqp(ev, bounds, seed)
+    if w is None:
+        least = min_drag(spec, seed=seed)
+        if math.isfinite(least):
+            msg = (f"infeasible: drag_nms <= {spec.drag_max_nms:g} N m s/rad cannot be met; "
+                   f"the least drag of designs meeting every other condition is "
+                   f"{least:.4g} N m s/rad")
+        else:
+            msg = "infeasible: no design meets the conditions besides the drag"
+        return Design(False, spec, {}, math.nan, math.inf, rx, ["drag"], msg)
+    p = _free_params(spec, w)
+    gains = {k: float(p[k]) for k in PARAM_NAMES}
+    e = evaluate(spec, np.array([[gains[k]] for k in PARAM_NAMES]))
+    notes = [f"r_A_supremum is the drag-free supremum: the drag limit costs "
+             f"{float(e.r_A[0]) / rx.r_A - 1.0:.3g} of it"]
+    if not bool(e.ok(spec)[0]):
+        notes.append("internal check: a margin is short (see the certificate)")
+    cons = ev(w)[1]
+    binding = [n for n, c in zip(_REAL_CONSTRAINTS, cons, strict=True) if c < 1e-6]
+    binding = [f"drag (drag_nms <= {spec.drag_max_nms:g} N m s/rad)" if n == "drag" else n
+               for n in binding]
+    if cons[drag_i] >= 1e-6:
+        notes.append("the drag limit does not bind")
+    return Design(True, spec, gains, float(e.J[0]), float(e.r_A[0]), rx, binding,
+                  f"feasible: r_A = {float(e.r_A[0]):.6g} rad with drag "
+                  f"{float(e.drag[0]):.4g} N m s/rad", 0, notes)
+
+
+def min_drag(spec: DesignSpec, *, seed: int = 0) -> float:
+    """The least drag_nms over designs meeting every condition but the drag limit (inf if
+    there is none): the floor that an infeasible ``drag_max_nms`` is reported against."""
+    free = replace(spec, drag_max_nms=None)
+    rx = relaxation(free, seed=seed)
+    if not rx.feasible:
+        return math.inf
+    bounds = _free_bounds(free, rx)
+
+    def ev(w: Arr) -> tuple[Arr, Arr]:
+        p = _free_params(free, w)
+        d = drag_symmetric(p["sigma"], p["sigma_hat"], p["P"], p["P_hat"], p["D"], p["D_hat"],
+                           p["K_hat"], p["_K0"], free.dbar_s)
+        obj = np.log(np.where(np.isfinite(d) & (d > 0), d, 1e300))
+        return np.asarray(obj, float), _free_eval(free, w)[1]
+
+    w = _de_slsqp(ev, bounds, seed)
+    return math.inf if w is None else math.exp(float(ev(w)[0]))
+
+
 def _check_spec(spec: DesignSpec) -> None:
     bad = []
     for name in ("dbar_s", "rate_hz", "qdot_max"):
@@ -164,6 +300,9 @@ def _check_spec(spec: DesignSpec) -> None:
             bad.append(f"{name} = {v!r} must be >= 0")
     if spec.tau2 <= 0:
         bad.append("tau_h_max and tau_e_max are both 0: r_A = 0 for any gains")
+    if spec.drag_max_nms is not None and not (math.isfinite(spec.drag_max_nms)
+                                              and spec.drag_max_nms > 0):
+        bad.append(f"drag_max_nms = {spec.drag_max_nms!r} must be a finite number > 0")
     if spec.torque_max_nm is not None and not spec.torque_max_nm > 0:
         bad.append(f"torque_max_nm = {spec.torque_max_nm!r} must be positive")
     for name in ("margin", "sampled_margin", "eps"):
