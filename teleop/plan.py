@@ -6,6 +6,7 @@ same scenario, so they agree on every number without exchanging them.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,11 @@ def make_plan(ls: LoadedScenario, *, constants: dict[Site, RobotConstants] | Non
             torque_limit=None if tl is None else np.broadcast_to(
                 np.asarray(tl, float), (n,)).copy(),
         )
+    R = sc.robot.start_error_max_rad
+    diag = float(np.linalg.norm(info.joint_upper - info.joint_lower))
+    if R is not None and math.isfinite(diag) and R > diag:
+        raise ConfigError(f"robot.start_error_max_rad = {R:g} rad exceeds the joint box's "
+                          f"diagonal ({diag:.6g} rad): no two starts are that far apart")
     if constants is None:
         cc = sc.robot.constants
         k = constants_for(sc.robot.urdf, n_samples=cc.samples, seed=cc.seed, margin=cc.margin)
@@ -79,6 +85,6 @@ def make_plan(ls: LoadedScenario, *, constants: dict[Site, RobotConstants] | Non
     inputs = CertificateInputs(
         constants=constants, dbar=dbar, tau_h_max=sc.operator.tau_max_nm,
         tau_e_max=sc.environment.tau_max_nm, q0=q0, dt_s=sc.run.dt_s, qdot_max=vbar, M0=M0,
-        physics_substeps=sc.run.physics_substeps,
+        physics_substeps=sc.run.physics_substeps, start_error_max=R,
     )
     return Plan(ls, info, constants, gains, q0, dbar, vbar, inputs, certify(gains, inputs))

@@ -77,6 +77,9 @@ class RobotConfig(_Model):
     q0_slave: list[float] | None = None  # rad; default: q0_master
     torque_max_nm: PosFloat | list[PosFloat] | None = None  # per-joint actuator limit
     qdot_max_rad_s: PosFloat | None = None  # bound on ||q'|| for the sampled-loop check
+    # certify for every start at rest with ||q0_master - q0_slave|| <= this (V0 of the worst);
+    # q0 must lie within it. None: V0 of q0 itself
+    start_error_max_rad: PosFloat | None = None
     gravity_error: Annotated[float, Field(ge=-1, le=1)] = 0.0  # relative g(q) error (delta_i)
     constants: ConstantsConfig = ConstantsConfig()
 
@@ -323,4 +326,11 @@ def initial_positions(sc: Scenario, n: int) -> dict[Site, Vec]:
                               f"got {len(q)}")
         if not all(math.isfinite(v) for v in q):
             raise ConfigError(f"robot.{key}: entries must be finite")
-    return {"master": np.array(qm, float), "slave": np.array(qs, float)}
+    q0: dict[Site, Vec] = {"master": np.array(qm, float), "slave": np.array(qs, float)}
+    R = sc.robot.start_error_max_rad
+    if R is not None:
+        err = float(np.linalg.norm(q0["master"] - q0["slave"]))
+        if err > R * (1.0 + 1e-12):  # the certificate's V0 covers starts within R only
+            raise ConfigError(f"robot.start_error_max_rad = {R:g} rad: the start lies outside "
+                              f"it (||q0_master - q0_slave|| = {err:.6g} rad)")
+    return q0

@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +63,10 @@ def register(sub: Any) -> None:
                    help="bound on drag_nms, the free-motion drag the operator feels "
                         "(N m s/rad; docs/theory.md, section 2): r_A is minimised subject "
                         "to it (default: no bound, the stiffest proxy)")
+    p.add_argument("--start-error-max", type=float, metavar="RAD", default=0.5,
+                   help="certify every start at rest in the joint box with "
+                        "||q_m(0) - q_s(0)|| <= RAD (V0 of the worst; written to "
+                        "robot.start_error_max_rad; default 0.5, 0: equal starts only)")
     p.add_argument("--target-r-a", type=float, metavar="RAD", default=None,
                    help="also report the lowest control rate at which r_A reaches this")
     p.add_argument("--eps", type=float, default=1e-4,
@@ -97,6 +102,7 @@ def _check_args(a: argparse.Namespace) -> None:
     _positive("--torque-max", a.torque_max)
     _positive("--target-r-a", a.target_r_a)
     _positive("--drag-max", a.drag_max)
+    _positive("--start-error-max", a.start_error_max, allow_zero=True)
     if a.tau_h == 0 and a.tau_e == 0:
         raise ConfigError("--tau-h and --tau-e are both 0: r_A = 0 for any gains; "
                           "give the bounds of the operator and environment torques")
@@ -112,8 +118,9 @@ def _check_args(a: argparse.Namespace) -> None:
             raise ConfigError(f"{name} = {v!r}: must be in [0, 0.5)")
 
 
-def _robot_facts(urdf: str, need_gravity: bool) -> tuple[int, float, float, str]:
-    """(n, default speed bound, gravity bound, robot name) from the URDF."""
+def _robot_facts(urdf: str, need_gravity: bool) -> tuple[int, float, float, str, float]:
+    """(n, default speed bound, gravity bound, robot name, the joint box's diagonal) from the
+    URDF."""
     from teleop.robot.arm import Robot
     from teleop.theory.constants import sampling_box
 
@@ -127,7 +134,8 @@ def _robot_facts(urdf: str, need_gravity: bool) -> tuple[int, float, float, str]
             for q in rng.uniform(lo, hi, size=(GRAVITY_SAMPLES, n)):
                 g_max = max(g_max, float(np.max(np.abs(rb.gravity(q)))))
             g_max *= 1.0 + GRAVITY_MARGIN
-        return n, vbar, g_max, rb.name
+        diag = float(np.linalg.norm(np.asarray(rb.joint_upper) - np.asarray(rb.joint_lower)))
+        return n, vbar, g_max, rb.name, diag
 
 
 def scenario_text(d: Design, urdf: str, *, note: str = "") -> str:
@@ -144,6 +152,8 @@ def scenario_text(d: Design, urdf: str, *, note: str = "") -> str:
         lines.append(f"# {note}")
     lines += ["", "[run]", f"control_rate_hz = {float(s.rate_hz)!r}", "", "[robot]",
               f"urdf = {json.dumps(urdf)}", f"qdot_max_rad_s = {float(s.qdot_max)!r}"]
+    if s.start_error_max_rad > 0:
+        lines.append(f"start_error_max_rad = {float(s.start_error_max_rad)!r}")
     if s.torque_max_nm is not None:
         lines.append(f"torque_max_nm = {float(s.torque_max_nm)!r}")
     lines += ["", "[controller]", 'type = "didi"']
@@ -170,15 +180,19 @@ def cmd_design(a: argparse.Namespace) -> int:
     _check_args(a)
     t0 = time.perf_counter()
     urdf = _urdf_for_scenario(a.robot)
-    n, vbar_default, g_max, robot_name = _robot_facts(urdf, a.torque_max is not None)
+    n, vbar_default, g_max, robot_name, diag = _robot_facts(urdf, a.torque_max is not None)
+    if math.isfinite(diag) and a.start_error_max > diag:
+        raise ConfigError(f"--start-error-max = {a.start_error_max:g} rad exceeds the joint "
+                          f"box's diagonal ({diag:.6g} rad)")
     vbar = vbar_default if a.qdot_max is None else float(a.qdot_max)
     k = constants_for(urdf)
     spec = DesignSpec(constants=k, dbar_s=a.delay_max, tau_h_max=a.tau_h, tau_e_max=a.tau_e,
                       rate_hz=a.rate, qdot_max=vbar, torque_max_nm=a.torque_max,
                       gravity_max_nm=g_max, margin=a.margin, sampled_margin=a.sampled_margin,
-                      eps=a.eps, drag_max_nms=a.drag_max)
+                      eps=a.eps, drag_max_nms=a.drag_max,
+                      start_error_max_rad=a.start_error_max)
     try:
-        d = design(spec, seed=a.seed)
+        d, speed_note = _design_with_speed(spec, a.seed)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     t_design = time.perf_counter() - t0
@@ -191,7 +205,9 @@ def cmd_design(a: argparse.Namespace) -> int:
         "constants": k.to_dict(), "margin": a.margin, "sampled_limit": spec.sampled_limit,
         "eps": a.eps, "message": d.message, "binding": d.binding,
         "r_A_supremum": d.relaxation.r_A if d.feasible else None,
-        "design_time_s": t_design, "notes": list(d.notes),
+        "design_time_s": t_design, "notes": list(d.notes) + ([speed_note] if speed_note else []),
+        "start_error_max_rad": a.start_error_max,
+        "speed_constraint": speed_note is None and d.feasible,
     }
     if not d.feasible:
         out.update({"r_A": None, "r_I": None, "kappa": None, "omega": None,
@@ -256,6 +272,18 @@ def cmd_design(a: argparse.Namespace) -> int:
     else:
         print(f"scenario written to {path}")
     return 0
+
+
+def _design_with_speed(spec: DesignSpec, seed: int) -> tuple[Design, str | None]:
+    """The design with speed_ok as a constraint, jointly with the others, where it can be met;
+    else the design without it and a note that the sampled verdict is conditional."""
+    d = design(replace(spec, require_speed_ok=True), seed=seed, explain=False)
+    if d.feasible:
+        return d, None
+    return design(spec, seed=seed), (
+        "speed_ok cannot be met jointly with the other constraints: the speed bound V implies "
+        f"exceeds qdot_max = {spec.qdot_max:g} rad/s for every design found, so the sampled "
+        "verdict is conditional (stable while ||q'|| <= qdot_max, which the run checks)")
 
 
 def _fin(x: float) -> float | None:

@@ -90,6 +90,9 @@ class CertificateInputs:
     M0: Mapping[Site, Vec] | None = None  # M_i(q_i(0)) (n x n); Theorem 1's V0 and r_lin
     physics_substeps: int = 1  # physics steps per control period, the torque held (sampled.py)
     sampled_rho_margin: float = 0.0  # substeps > 1: the sampled verdict is rho < 1 - margin
+    # V0 for the worst start at rest with ||q_m(0) - q_s(0)|| <= this (docs/theory.md, 6);
+    # None: V0 of the start q0
+    start_error_max: float | None = None
 
 
 @dataclass(frozen=True)
@@ -427,7 +430,8 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         kappa_p = min(g.psi, delta_p, g.gamma)
         omega = min(g.master.omega, g.slave.omega)
         p_prime = float(min(np.min(g.master.P), np.min(g.slave.P), np.min(g.P_hat)))
-        V0 = initial_V_theorem2(g, x.q0["master"], x.q0["slave"])
+        V0 = initial_V_theorem2(g, x.q0["master"], x.q0["slave"]) \
+            if x.start_error_max is None else worst_V0_theorem2(g, x.start_error_max)
         r_I, r_A = _radii(V0, tau2, kappa, omega, p_prime, 6.0, 1.5)  # erratum 1
         # eq. 59-60 as printed: constant p'/4 of eq. 62 and the printed kappa (issue 11, 4)
         r_Ip, r_Ap = _radii(V0, tau2, kappa_p, omega, p_prime, 4.0, 1.0)
@@ -444,7 +448,8 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         kappa = g.kappa
         omega = min(g.master.omega, g.slave.omega)
         p = float(np.min(g.master.P))
-        V0 = initial_V_theorem1(g, x)
+        V0 = initial_V_theorem1(g, x) if x.start_error_max is None \
+            else worst_V0_theorem1(g, x, x.start_error_max)
         r_I, r_A = _radii(V0, tau2, kappa, omega, p, 2.0, 0.5)  # eq. 25-26
         if max(x.dbar.values()) > 0:
             notes.append("Theorem 1 assumes no delay; the network of this scenario has delay.")
@@ -486,6 +491,18 @@ def initial_V_theorem2(g: Gains, q0_m: Vec, q0_s: Vec) -> float:
     sh = g.sigma_hat * e
     v = 0.5 * float(sh @ (g.master.M_hat * sh)) + 0.5 * float(sh @ (g.slave.M_hat * sh))
     return v + 0.5 * float(d @ (g.P_hat * d))
+
+
+def worst_V0_theorem2(g: Gains, R: float) -> float:
+    """max of ``initial_V_theorem2`` over ||q_m(0) - q_s(0)|| <= R (docs/theory.md, section 6).
+
+    V0 = sum_k a_k d_k^2 with a_k = 1/2 (sigma_hat^2 Ph_k^2 (Mh_m,k + Mh_s,k) + Ph_k), a
+    diagonal form in d, whose largest value on the ball is R^2 max_k a_k (attained along the
+    joint of the largest a_k; an upper bound where the joint box is narrower than R).
+    """
+    Ph = g.P_hat
+    a = 0.5 * (g.sigma_hat ** 2 * Ph * Ph * (g.master.M_hat + g.slave.M_hat) + Ph)
+    return float(R * R * np.max(a))
 
 
 # --------------------------------------------------------------------------------------------
@@ -531,3 +548,11 @@ def initial_V_theorem1(g: Gains, x: CertificateInputs) -> float:
         M = np.asarray(x.M0[s], float)
         v += g.sigma ** 2 / 2.0 * float(d @ M @ d)
     return v
+
+
+def worst_V0_theorem1(g: Gains, x: CertificateInputs, R: float) -> float:
+    """max of ``initial_V_theorem1`` over ||d|| <= R and any start pose: d' M_i d <= lambda_i2
+    ||d||^2 (the start may be anywhere in the box), so R^2 (sigma^2/2 sum_i lambda_i2 +
+    max_k P_k/2)."""
+    lam = sum(x.constants[s].lambda2 for s in SITES)
+    return float(R * R * (g.sigma ** 2 / 2.0 * lam + 0.5 * float(np.max(g.master.P))))

@@ -136,6 +136,17 @@ class DesignSpec:
     sampled_margin: float = 0.02
     eps: float = 1e-4  # accepted relative loss of p' kappa omega against the supremum
     drag_max_nms: float | None = None  # drag_nms <= this (``drag_symmetric``); None: free
+    # V0 for the worst start at rest with ||q_m(0) - q_s(0)|| <= this (``V0_symmetric``): it
+    # enters the torque bound and the speed bound
+    start_error_max_rad: float = 0.0
+    require_speed_ok: bool = False  # the speed bound V implies within qdot_max (speed_ok)
+
+    @property
+    def free_search(self) -> bool:
+        """The constraints the two-stage reduction cannot carry (a drag limit, the speed
+        bound, a torque bound with V0 > 0) need the free search of ``search``."""
+        return self.drag_max_nms is not None or self.require_speed_ok or (
+            self.torque_max_nm is not None and self.start_error_max_rad > 0)
 
     @property
     def dt_s(self) -> float:
@@ -168,6 +179,7 @@ class Evaluation:
     r_A: Arr
     sampled: Arr  # the sampled-loop value (stable iff < 2)
     drag: Arr  # drag_nms, both delays at dbar (``drag_symmetric``)
+    v_bound: Arr  # the speed bound V implies (``speed_symmetric``, V0 of start_error_max_rad)
 
     def ok(self, spec: DesignSpec) -> npt.NDArray[np.bool_]:
         """Every condition with its margin, kappa and omega positive, the sampled limit and
@@ -176,6 +188,8 @@ class Evaluation:
                           & (self.sampled <= spec.sampled_limit))
         if spec.drag_max_nms is not None:
             good &= self.drag <= spec.drag_max_nms
+        if spec.require_speed_ok:
+            good &= self.v_bound <= spec.qdot_max
         for k in MARGIN_CONDITIONS:
             good &= self.margins[k] >= spec.margin * self.scales[k]
         return good
@@ -187,6 +201,8 @@ class Evaluation:
             v = np.maximum(self.sampled - spec.sampled_limit, 0.0)
             if spec.drag_max_nms is not None:
                 v = v + np.maximum(self.drag / spec.drag_max_nms - 1.0, 0.0)
+            if spec.require_speed_ok:
+                v = v + np.maximum(self.v_bound / spec.qdot_max - 1.0, 0.0)
             for k in MARGIN_CONDITIONS:
                 sc = np.maximum(self.scales[k], 1e-300)
                 v = v + np.maximum(spec.margin - self.margins[k] / sc, 0.0)
@@ -240,7 +256,44 @@ def _evaluate(spec: DesignSpec, x: Arr) -> Evaluation:
     r_A = np.where((kappa > 0) & (om > 0) & (p_prime > 0),
                    np.sqrt(1.5 * spec.tau2 / np.where(J > 0, J, 1.0)), np.inf)
     drag = drag_symmetric(s, sh, P, Ph, D, Dh, Kh, K0, d)
-    return Evaluation(margins, scales, K0, delta, kappa, om, p_prime, J, r_A, sampled, drag)
+    Vb = V_bar_symmetric(spec, sh, Ph, Mh, kappa, om)
+    v_b = speed_symmetric(spec, Vb, s, P)
+    return Evaluation(margins, scales, K0, delta, kappa, om, p_prime, J, r_A, sampled, drag,
+                      v_b)
+
+
+def V0_symmetric(R: float, sigma_hat: Arr, P_hat: Arr, M_hat: Arr) -> Arr:
+    """``certificate.worst_V0_theorem2`` for symmetric scalar gains: the worst V0 of a start at
+    rest with ||q_m(0) - q_s(0)|| <= R, R^2 (sigma_hat^2 M_hat P_hat^2 + P_hat/2)."""
+    return np.asarray(R * R * (sigma_hat * sigma_hat * M_hat * P_hat * P_hat + P_hat / 2.0),
+                      float)
+
+
+def V_bar_symmetric(spec: DesignSpec, sigma_hat: Arr, P_hat: Arr, M_hat: Arr, kappa: Arr,
+                    omega: Arr) -> Arr:
+    """``bounds.V_bar``: V0 (worst start of ``start_error_max_rad``) + tau2/(4 kappa omega),
+    inf where kappa or omega is not positive."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        ok = (kappa > 0) & (omega > 0)
+        out = V0_symmetric(spec.start_error_max_rad, sigma_hat, P_hat, M_hat) \
+            + spec.tau2 / (4.0 * np.where(ok, kappa * omega, 1.0))
+    return np.asarray(np.where(ok, out, np.inf), float)
+
+
+def speed_symmetric(spec: DesignSpec, Vbar: Arr, sigma: Arr, P: Arr) -> Arr:
+    """``bounds.speed_bound`` of either site: sqrt(2 Vbar (1/lambda_1 + sigma^2/P))."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        out = np.sqrt(2.0 * Vbar * (1.0 / spec.constants.lambda1 + sigma * sigma / P))
+    return np.asarray(np.where(P > 0, out, np.inf), float)
+
+
+def torque_symmetric(spec: DesignSpec, Vbar: Arr, K0: Arr, sigma: Arr, P: Arr, D: Arr) -> Arr:
+    """The control-torque bound of the module doc with V up to ``Vbar``:
+    sqrt(2 Vbar (K(vbar)^2/lambda_1 + P)) + D vbar."""
+    v, k = spec.qdot_max, spec.constants
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        Kv = K0 + sigma * k.c * v * v
+        return np.asarray(np.sqrt(2.0 * Vbar * (Kv * Kv / k.lambda1 + P)) + D * v, float)
 
 
 def drag_symmetric(sigma: Arr, sigma_hat: Arr, P: Arr, P_hat: Arr, D: Arr, D_hat: Arr,

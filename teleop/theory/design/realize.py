@@ -11,16 +11,19 @@ from teleop.theory.design.problem import (
     _SAFETY,
     Arr,
     DesignSpec,
+    V_bar_symmetric,
     _delay_factor,
     _delta,
     _robot_side,
     _torque_slack,
     drag_symmetric,
+    speed_symmetric,
+    torque_symmetric,
 )
 from teleop.theory.design.relax import Relaxation, _relax_bounds, _slsqp
 
 _REAL_CONSTRAINTS = ("Pbar", "delta>=kappa", "Ktil", "Q>0", "W", "P_hat>=P", "omega>0",
-                     "torque", "drag")
+                     "torque", "drag", "speed")
 
 
 def _real_params(spec: DesignSpec, sh: float | Arr, z: Arr, omega_frac: Arr | float = 1.0,
@@ -103,7 +106,18 @@ def _real_cons(spec: DesignSpec, sh: float | Arr, p: dict[str, Arr]) -> tuple[Ar
         g_w = p["_W"] - m
         g_ph = np.log(Ph / P)
         g_omega = p["omega"] / np.maximum(np.abs(p["_K0"]), 1e-300)
-        g_torque = _torque_slack(spec, p["_torque"], sigma)
+        if spec.start_error_max_rad > 0 or spec.require_speed_ok:
+            # V0 of the worst start raises V's bound, which the torque and speed bounds use
+            Vb = V_bar_symmetric(spec, p["sigma_hat"], Ph, Mh, kappa, p["omega"])
+            torque = torque_symmetric(spec, Vb, p["_K0"], sigma, P, p["D"])
+            g_torque = _torque_slack(spec, np.where(np.isfinite(torque), torque, 1e300),
+                                     sigma)
+            v_b = speed_symmetric(spec, Vb, sigma, P)
+            g_speed = np.log(spec.qdot_max * (1.0 - 1e-6) / np.where(v_b > 0, v_b, 1e-300)) \
+                if spec.require_speed_ok else np.ones_like(sigma)
+        else:
+            g_torque = _torque_slack(spec, p["_torque"], sigma)
+            g_speed = np.ones_like(sigma)
         if spec.drag_max_nms is None:
             g_drag = np.ones_like(sigma)
         else:
@@ -115,7 +129,7 @@ def _real_cons(spec: DesignSpec, sh: float | Arr, p: dict[str, Arr]) -> tuple[Ar
         obj = -(np.log(np.where(p["omega"] > 0, p["omega"], 1e-300)) + np.log(P)
                 + np.log(kappa))
     cons = np.stack(np.broadcast_arrays(g_pbar, g_delta, g_ktil, g_q, g_w, g_ph, g_omega,
-                                        g_torque, g_drag))
+                                        g_torque, g_drag, g_speed))
     cons = np.where(np.isfinite(cons), cons, -1e6)
     return np.asarray(obj, float), np.asarray(cons, float)
 

@@ -83,24 +83,28 @@ def gains_from_scalars(p: dict[str, float], n: int) -> Gains:
 
 
 def certificate_inputs(spec: DesignSpec, n: int) -> CertificateInputs:
-    """What ``certify`` needs for the designed scenario (default start: q0 = 0 at both sites)."""
+    """What ``certify`` needs for the designed scenario (default start: q0 = 0 at both sites;
+    V0 of the worst start within ``start_error_max_rad`` when it is positive)."""
     both: dict[Site, RobotConstants] = {"master": spec.constants, "slave": spec.constants}
     return CertificateInputs(
         constants=both, dbar={"master": spec.dbar_s, "slave": spec.dbar_s},
         tau_h_max=spec.tau_h_max, tau_e_max=spec.tau_e_max,
         q0={"master": np.zeros(n), "slave": np.zeros(n)}, dt_s=spec.dt_s,
-        qdot_max={"master": spec.qdot_max, "slave": spec.qdot_max})
+        qdot_max={"master": spec.qdot_max, "slave": spec.qdot_max},
+        start_error_max=spec.start_error_max_rad if spec.start_error_max_rad > 0 else None)
 
 
-def design(spec: DesignSpec, *, seed: int = 0) -> Design:
-    """Stage 1 (the supremum), then stage 2 (finite gains within ``eps`` of it)."""
+def design(spec: DesignSpec, *, seed: int = 0, explain: bool = True) -> Design:
+    """Stage 1 (the supremum), then stage 2 (finite gains within ``eps`` of it); the free
+    search (``_design_drag``) where the constraints need it. ``explain=False`` skips the
+    search for the floor of an infeasible drag limit."""
     _check_spec(spec)
     rx = relaxation(spec, seed=seed)
     if not rx.feasible:
         binding, msg = _explain_infeasible(spec, rx)
         return Design(False, spec, {}, math.nan, math.inf, rx, binding, msg)
-    if spec.drag_max_nms is not None:
-        return _design_drag(spec, rx, seed)
+    if spec.free_search:
+        return _design_drag(spec, rx, seed, explain)
     # the target: eps below the supremum at stage 2's own (internal, _SAFETY times larger)
     # margins, so that the safety factor itself is not counted against eps
     rx_int = _relax_solve(spec, y0=rx.y) if rx.y is not None else rx
@@ -223,9 +227,10 @@ def _slsqp_vec(ev: Callable[[Arr], tuple[Arr, Arr]], x0: Arr,
     return np.asarray(r.x, float)
 
 
-def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int) -> Design:
-    """Minimise r_A subject to Theorem 2, the sampled loop, the torque limit and
-    ``drag_nms <= drag_max_nms``.
+def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int, explain: bool = True) -> Design:
+    """Minimise r_A subject to Theorem 2, the sampled loop, the torque limit (V0 of the worst
+    start included), ``drag_nms <= drag_max_nms`` and, if required, the speed bound V
+    implies within qdot_max (speed_ok).
 
     The drag-free optimum asks for an infinitely stiff proxy (sigma_hat -> 0, step 10 of the
     problem's doc), whose drag is infinite, and for the whole sampled budget in K0, which the
@@ -241,6 +246,11 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int) -> Design:
         return _free_eval(spec, w)
 
     w = _de_slsqp(ev, bounds, seed)
+    if w is None and not explain:
+        return Design(False, spec, {}, math.nan, math.inf, rx, [], "infeasible")
+    if w is None and spec.drag_max_nms is None:
+        return Design(False, spec, {}, math.nan, math.inf, rx, ["speed"],
+                      "infeasible: no design meets the speed bound with the other conditions")
     if w is None:
         least = min_drag(spec, seed=seed)
         if math.isfinite(least):
@@ -261,7 +271,7 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int) -> Design:
     binding = [n for n, c in zip(_REAL_CONSTRAINTS, cons, strict=True) if c < 1e-6]
     binding = [f"drag (drag_nms <= {spec.drag_max_nms:g} N m s/rad)" if n == "drag" else n
                for n in binding]
-    if cons[drag_i] >= 1e-6:
+    if spec.drag_max_nms is not None and cons[drag_i] >= 1e-6:
         notes.append("the drag limit does not bind")
     return Design(True, spec, gains, float(e.J[0]), float(e.r_A[0]), rx, binding,
                   f"feasible: r_A = {float(e.r_A[0]):.6g} rad with drag "
@@ -271,7 +281,7 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int) -> Design:
 def min_drag(spec: DesignSpec, *, seed: int = 0) -> float:
     """The least drag_nms over designs meeting every condition but the drag limit (inf if
     there is none): the floor that an infeasible ``drag_max_nms`` is reported against."""
-    free = replace(spec, drag_max_nms=None)
+    free = replace(spec, drag_max_nms=None, require_speed_ok=False)
     rx = relaxation(free, seed=seed)
     if not rx.feasible:
         return math.inf
@@ -294,7 +304,7 @@ def _check_spec(spec: DesignSpec) -> None:
         v = getattr(spec, name)
         if not (math.isfinite(v) and v > 0):
             bad.append(f"{name} = {v!r} must be positive")
-    for name in ("tau_h_max", "tau_e_max", "gravity_max_nm"):
+    for name in ("tau_h_max", "tau_e_max", "gravity_max_nm", "start_error_max_rad"):
         v = getattr(spec, name)
         if not (math.isfinite(v) and v >= 0):
             bad.append(f"{name} = {v!r} must be >= 0")
