@@ -253,12 +253,12 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int, explain: bool = Tr
                       "infeasible: no design meets the speed bound with the other conditions")
     if w is None:
         least = min_drag(spec, seed=seed)
-        if math.isfinite(least):
-            msg = (f"infeasible: drag_nms <= {spec.drag_max_nms:g} N m s/rad cannot be met; "
-                   f"the least drag of designs meeting every other condition is "
-                   f"{least:.4g} N m s/rad")
-        else:
-            msg = "infeasible: no design meets the conditions besides the drag"
+        if not math.isfinite(least):  # the others fail without the drag: name them
+            binding, msg = _explain_infeasible(replace(spec, drag_max_nms=None), rx)
+            return Design(False, spec, {}, math.nan, math.inf, rx, binding, msg)
+        msg = (f"infeasible: drag_nms <= {spec.drag_max_nms:g} N m s/rad cannot be met; "
+               f"the least drag of designs meeting every other condition is "
+               f"{least:.4g} N m s/rad")
         return Design(False, spec, {}, math.nan, math.inf, rx, ["drag"], msg)
     p = _free_params(spec, w)
     gains = {k: float(p[k]) for k in PARAM_NAMES}
