@@ -94,6 +94,14 @@ def test_nothing_in_the_core_imports_the_dashboards():
     assert offenders(core_files(), ("dashboards",)) == {}
 
 
+def loaded_by(code: str) -> str:
+    """What a fresh interpreter running ``code`` (which prints module names) prints."""
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p.stdout.strip()
+
+
 @pytest.mark.parametrize("entry", ["master_site.__main__", "slave_site.__main__",
                                    "netem.__main__"])
 def test_a_process_entry_point_loads_neither_the_cli_nor_the_lab(entry):
@@ -101,10 +109,8 @@ def test_a_process_entry_point_loads_neither_the_cli_nor_the_lab(entry):
             "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'dashboards' or "
             "m == 'teleop.cli' or m.startswith(('teleop.cli.', 'teleop.lab')))\n"
             "print(' '.join(bad))\n")
-    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.strip() == "", f"{entry} loads {p.stdout.strip()}"
+    loaded = loaded_by(code)
+    assert loaded == "", f"{entry} loads {loaded}"
 
 
 def test_planning_a_run_does_not_load_scipy_optimize():
@@ -122,7 +128,5 @@ def test_planning_a_run_does_not_load_scipy_optimize():
             "import netem.__main__\n"
             "make_plan(load_scenario('scenarios/demo.toml'))\n"
             "print(' '.join(sorted(m for m in sys.modules if m.startswith('scipy.optimize'))))\n")
-    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
-    assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.strip() == "", f"planning loads {p.stdout.strip()}"
+    loaded = loaded_by(code)
+    assert loaded == "", f"planning loads {loaded}"

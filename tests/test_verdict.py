@@ -18,6 +18,7 @@ from teleop.cli.console import verdict
 from teleop.cli.run import run_exit_code
 from teleop.lab.runner import cell_status
 from teleop.observe.summary import build_summary, summarize
+from teleop.observe.telemetry import JointView
 from teleop.observe.verdict import certificate_failed, certified_bound_broken
 from teleop.plan import Plan, make_plan
 from teleop.scenario import load_scenario
@@ -123,6 +124,16 @@ def test_a_state_gone_non_finite_breaks_the_bounds(plan: Plan) -> None:
     assert s["certified_bound_broken"] is True
 
 
+def _over_tight_with_tau_h_over(plan: Plan, N: int) -> JointView:
+    """A view whose error breaks the tight envelope from tick 40 on while tau_h broke its bound
+    (a premise) at tick 5."""
+    tau_h = np.zeros(N)
+    tau_h[5] = 2 * plan.scenario.s.operator.tau_max_nm
+    e = _over_tight(plan, N, 40)
+    return synthetic.view(N, master={"q": np.stack([e, np.zeros(N)], axis=1),
+                                     "tau_ext_norm": tau_h})
+
+
 def test_the_console_fits_80_columns_whole(plan: Plan) -> None:
     """What a pipe gets (rich's 80 columns): every cell whole, the verdict in words."""
     import io
@@ -132,12 +143,7 @@ def test_the_console_fits_80_columns_whole(plan: Plan) -> None:
     from teleop.cli.console import print_summary
 
     N = 100
-    sc = plan.scenario.s
-    tau_h = np.zeros(N)
-    tau_h[5] = 2 * sc.operator.tau_max_nm
-    e = _over_tight(plan, N, 40)
-    v = synthetic.view(N, master={"q": np.stack([e, np.zeros(N)], axis=1),
-                                  "tau_ext_norm": tau_h})
+    v = _over_tight_with_tau_h_over(plan, N)
     s = build_summary(plan, v, network={}, timing={}, safe_hold=None, sites_complete=True)
     buf = io.StringIO()
     print_summary(s, Console(file=buf, width=80, color_system=None))
@@ -150,12 +156,7 @@ def test_the_console_fits_80_columns_whole(plan: Plan) -> None:
 
 def test_a_broken_premise_excuses_the_bound(plan: Plan) -> None:
     N = 100
-    sc = plan.scenario.s
-    tau_h = np.zeros(N)
-    tau_h[5] = 2 * sc.operator.tau_max_nm
-    e = _over_tight(plan, N, 40)
-    v = synthetic.view(N, master={"q": np.stack([e, np.zeros(N)], axis=1),
-                                  "tau_ext_norm": tau_h})
+    v = _over_tight_with_tau_h_over(plan, N)
     s = summarize(v, plan)
     assert s["certified_bound_broken"] is True and s["broken_premises"] == ["tau_h"]
     assert not certificate_failed(s) and run_exit_code(s) == 0
