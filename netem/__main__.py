@@ -22,7 +22,7 @@ from teleop.flags import (
     overrides_of,
     token_of,
 )
-from teleop.lifecycle import EXIT_INT, install_signal_handlers
+from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of
 from teleop.net import link
 from teleop.scenario import load_scenario
 
@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="netem %(levelname)s %(message)s", stream=sys.stderr)
     stop = install_signal_handlers()
     try:
+        lifeline_of(args.lifeline_fd, stop, say=lambda m: log.warning("%s", m))
         apply_zenoh_config(args)
         ls = load_scenario(args.scenario, overrides_of(args))
         run = ls.s.run

@@ -53,6 +53,8 @@ def add_network_args(p: argparse.ArgumentParser, *, listen_default: str | None =
                    help="a Zenoh JSON5 config to start from (TLS, access control); endpoints "
                         "and mode still come from the flags (also $TELEOP_ZENOH_CONFIG)")
     p.add_argument("--ready-file", default=None, help=argparse.SUPPRESS)
+    # the read end of the launcher's lifeline pipe (teleop.lifecycle): stop when it closes
+    p.add_argument("--lifeline-fd", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--quiet", action="store_true")
 
 

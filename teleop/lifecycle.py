@@ -4,6 +4,13 @@ Every process (the middleman, both sites, the launcher, an observer) turns SIGTE
 into a stop flag its loop polls, so that it leaves through its `finally` blocks and closes its
 Zenoh session (FACTS: a callback subscriber left declared hangs interpreter exit). A child says
 it is up by writing a ready file; its parent waits on that file, never on a sleep.
+
+A child never outlives the process that started it: the parent holds the only write end of a
+pipe (the *lifeline*), each child the read end (``--lifeline-fd``). However the parent ends -
+SIGKILL included, when no handler runs - the kernel closes its write end and the children read
+end-of-file: they stop as on SIGTERM, and leave at once if that takes longer than a grace
+period. (FACTS: ``PR_SET_PDEATHSIG`` fires when the forking *thread* exits, and ``preexec_fn``
+is unsafe in a threaded parent.) A process started by hand has no lifeline and runs as before.
 """
 
 from __future__ import annotations
@@ -18,12 +25,17 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final
 
+from teleop.errors import ConfigError
+
 #: exit codes, the same for every process and the ``teleop`` command (part of the interface)
 EXIT_OK: Final = 0
 EXIT_FAIL: Final = 1  # a verdict failed (certify, design)
 EXIT_CONFIG: Final = 2  # a bad scenario or command line
 EXIT_PEER: Final = 3  # a peer lost or a process crashed
 EXIT_INT: Final = 130  # interrupted (SIGINT / SIGTERM)
+
+#: a child whose parent is gone gets this long to leave through its `finally` blocks
+LIFELINE_GRACE_S: Final = 2.0
 
 
 def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
@@ -74,3 +86,59 @@ def wait_ready_file(
         if time.monotonic() > deadline:
             raise TimeoutError(f"{p} did not appear within {timeout_s} s")
         time.sleep(poll_s)
+
+
+class Lifeline:
+    """The parent's side: a pipe whose write end only this process holds (it is not inherited:
+    ``os.pipe`` makes both ends close-on-exec). Give children ``pass_fds=(lifeline.fd,)`` and
+    ``--lifeline-fd <fd>``; ``close()`` (or this process's death) tells them to stop."""
+
+    def __init__(self) -> None:
+        self.fd, self._w = os.pipe()
+        self._closed = False
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            for fd in (self._w, self.fd):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+
+def watch_lifeline(fd: int, stop: threading.Event, *, grace_s: float = LIFELINE_GRACE_S,
+                   exit_code: int = EXIT_PEER, say: Any = None) -> threading.Thread:
+    """The child's side: a daemon thread reads `fd` until end-of-file (the parent is gone), then
+    sets `stop` (the clean way out) and, if this process is still running `grace_s` later, ends
+    it with `exit_code` (``os._exit``: nobody is left to wait for a cleaner one)."""
+    os.fstat(fd)  # OSError (EBADF) now, not in the thread
+
+    def watch() -> None:
+        while True:
+            try:
+                if not os.read(fd, 64):
+                    break
+            except InterruptedError:
+                continue
+            except OSError:
+                break
+        if say is not None:
+            with contextlib.suppress(Exception):
+                say("the process that started this one is gone: stopping")
+        stop.set()
+        time.sleep(grace_s)
+        os._exit(exit_code)
+
+    th = threading.Thread(target=watch, name="lifeline", daemon=True)
+    th.start()
+    return th
+
+
+def lifeline_of(fd: int | None, stop: threading.Event, *, say: Any = None) -> None:
+    """``--lifeline-fd``: watch it (see `watch_lifeline`); None (started by hand): nothing.
+    A descriptor that is not open is a bad command line (ConfigError, exit 2)."""
+    if fd is None:
+        return
+    try:
+        watch_lifeline(fd, stop, say=say)
+    except OSError as e:
+        raise ConfigError(f"--lifeline-fd {fd}: {e.strerror or e}") from None

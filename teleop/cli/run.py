@@ -30,11 +30,19 @@ from teleop.lifecycle import (
     EXIT_INT,
     EXIT_OK,
     EXIT_PEER,
+    Lifeline,
     wait_ready_file,
 )
 
 CHILD_READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.5
+#: the launcher's own Zenoh session: the children's link lease (flags, link.session_config), so
+#: that it, too, sees a frozen middleman (the router) go within about a second
+LAUNCHER_LEASE_MS = 1000
+#: a child stopped (SIGSTOP, a debugger) this long is lost, whatever the clock: the sites see a
+#: frozen peer in lockstep after the lease, but in wall time they hold and wait for it (a short
+#: freeze is survived: safe hold, then re-coupling)
+FROZEN_LOST_S = 3.0
 
 
 def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:
@@ -58,16 +66,21 @@ def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:
 
 
 class Child:
-    def __init__(self, name: str, argv: list[str], log_dir: Path) -> None:
+    def __init__(self, name: str, argv: list[str], log_dir: Path,
+                 lifeline: Lifeline | None = None) -> None:
         self.name = name
         self.ready = log_dir / f"{name}.ready"
         self.log_path = log_dir / f"{name}.log"
         self.log = self.log_path.open("wb")
+        self.frozen_since: float | None = None
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # the lifeline's read end: the child stops by itself when this process is gone, even
+        # SIGKILLed (teleop.lifecycle); in a session of its own, our Ctrl-C is handled here
+        life = [] if lifeline is None else ["--lifeline-fd", str(lifeline.fd)]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", *argv, "--ready-file", str(self.ready)],
+            [sys.executable, "-m", *argv, "--ready-file", str(self.ready), *life],
             stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.STDOUT, env=env,
-            start_new_session=True)  # our Ctrl-C is handled here, not delivered to children
+            start_new_session=True, pass_fds=() if lifeline is None else (lifeline.fd,))
 
     def poll(self) -> int | None:
         return self.proc.poll()
@@ -108,6 +121,15 @@ class Child:
 
     def close(self) -> None:
         self.log.close()
+
+    def frozen_for(self, now: float) -> float:
+        """How long it has been seen stopped (0 when running), for the supervisor's polls."""
+        if self.poll() is not None or not self.frozen():
+            self.frozen_since = None
+            return 0.0
+        if self.frozen_since is None:
+            self.frozen_since = now
+        return now - self.frozen_since
 
 
 def stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
@@ -155,6 +177,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     site_extra = ["--gui"] if a.gui else []
     scen = scenario_args_of(a)
     children: list[Child] = []
+    lifeline = Lifeline()
     interrupted = threading.Event()
     old = signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
     t_start = time.monotonic()
@@ -163,19 +186,26 @@ def cmd_run(a: argparse.Namespace) -> int:
     try:
         rec = make_recorder(a, plan, run_id, "launcher")
         children.append(Child("netem", ["netem", *scen, "--listen", listen, "--observers", "1",
-                                        *common], work))
+                                        *common], work, lifeline))
         _wait_ready(children[0])
-        with open_session([], [listen], mode="client") as ses:
+        with open_session([], [listen], mode="client", lease_ms=LAUNCHER_LEASE_MS) as ses:
             col = Collector(ses, run_id, token, plan, recorder=rec)
+            finished = False
             try:
                 for role in ("master", "slave"):
                     children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
-                                                 *common, *site_extra], work))
+                                                 *common, *site_extra], work, lifeline))
                 status = _supervise(children, col, plan, interrupted, quiet=a.quiet)
                 if status != EXIT_OK:
                     return status
                 col.wait_final(timeout_s=10.0)
+                finished = True
             finally:
+                if not finished:
+                    # the children first: a frozen middleman is the Zenoh router, and closing
+                    # our subscriptions and session against it blocks until it is gone
+                    # (issue 14: `teleop run` hung until the middleman was continued)
+                    stop_children(children)
                 col.close()
         wall = time.monotonic() - t_start
         summary = col.summary(wall_time_s=wall)
@@ -185,6 +215,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
         stop_children(children)
+        lifeline.close()
         if not failed_keep_logs(children, work):
             shutil.rmtree(work, ignore_errors=True)
         finish_recording(rec, summary, serve=bool(a.serve))
@@ -239,7 +270,19 @@ def _supervise(children: list[Child], col: Any, plan: Any, interrupted: threadin
             if interrupted.is_set():
                 print("teleop: terminated; stopping the processes", file=sys.stderr)
                 return EXIT_INT
+            now = time.monotonic()
+            frozen = [c for c in children if c.frozen_for(now) > 0.0]
+            long_frozen = [c for c in frozen if c.frozen_for(now) >= FROZEN_LOST_S]
             done = [c for c in children if c.poll() is not None]
+            if frozen and (long_frozen or any(c.poll() not in (None, 0) for c in done)):
+                # a peer that lost the frozen one exits 3 naming it; say which one it was
+                names = ", ".join(c.name for c in (long_frozen or frozen))
+                print(f"teleop: {names} stopped responding (frozen, lost); stopping the others",
+                      file=sys.stderr)
+                for c in done:
+                    if c.poll() not in (None, 0) and c.tail():
+                        print(c.tail(), file=sys.stderr)
+                return EXIT_PEER
             for c in done:
                 rc = c.poll()
                 if rc != 0:

@@ -20,6 +20,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from teleop.lifecycle import Lifeline
+
 SERVER_MEMORY_LIMIT = "256MiB"  # what a served viewer keeps for late viewers (FACTS)
 SERVER_START_TIMEOUT_S = 15.0
 SPAWN_PORT = 9876  # rerun's default viewer port
@@ -100,8 +102,14 @@ class ViewerServer:
                 "--server-memory-limit", memory_limit]
         out: Any = log_path.open("wb") if log_path else subprocess.DEVNULL
         self._log = out if log_path else None
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+        # behind a watchdog holding our lifeline: the server never outlives this process, even
+        # SIGKILLed (issue 14); `proc` is the watchdog, which stops the server with itself
+        self._lifeline = Lifeline()
+        watched = [sys.executable, "-m", "teleop.watchdog", "--lifeline-fd",
+                   str(self._lifeline.fd), "--", *argv]
+        self.proc = subprocess.Popen(watched, stdin=subprocess.DEVNULL, stdout=out,
+                                     stderr=subprocess.STDOUT, start_new_session=True,
+                                     pass_fds=(self._lifeline.fd,))
         try:
             # both: loggers connect to the gRPC port, and the URL we print is the page's
             wait_port(host, self.grpc_port, SERVER_START_TIMEOUT_S, self.proc)
@@ -165,6 +173,7 @@ class ViewerServer:
         if self._log is not None:
             self._log.close()
             self._log = None
+        self._lifeline.close()
 
 
 def merge_recordings(paths: Sequence[str | Path], out: str | Path) -> Path:

@@ -20,7 +20,7 @@ from teleop.flags import (
     load_plan,
     token_of,
 )
-from teleop.lifecycle import EXIT_INT, install_signal_handlers
+from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of
 from teleop.net.roles import Site
 from teleop.site.process import SiteOptions, run_site
 
@@ -40,6 +40,8 @@ def site_main(role: Site, argv: list[str] | None,
     stop = install_signal_handlers()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
+        lifeline_of(a.lifeline_fd, stop, say=None if a.quiet else
+                    lambda m: print(f"[{role}] {m}", file=sys.stderr, flush=True))
         apply_zenoh_config(a)
         plan = load_plan(a)
         listen = a.listen or []
