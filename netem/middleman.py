@@ -20,6 +20,9 @@ Protocol (keys in `teleop.net.link.Keys`):
    0 when both sites sent all `n_ticks` samples (or stop came), 3 (peer lost) when a site
    vanished before its last sample; then a `stop` with reason "peer_lost:<role>" is published
    so that the other site does not wait for samples that will never come.
+7. A `diverged` on `ctl/stop` (a site's loop diverged at some tick, `teleop.net.wire`) is no
+   stop: the other site still runs up to that tick, so the middleman goes on forwarding; from
+   then on a site that leaves is done, not lost, and the exit is 0 once both have left.
 """
 
 from __future__ import annotations
@@ -154,6 +157,7 @@ class _Middleman:
         self.t0_ns = 0
         self._cpu0 = time.process_time()
         self.last_stats: dict[str, dict[str, Any]] = {}
+        self.diverged: wire.Diverged | None = None  # the run ends after this tick
         self._closers: list[Callable[[], None]] = []
 
         self.ctl_hello = self._own(link.Mailbox(session, keys.hello_any, wakeup=self.wakeup))
@@ -299,6 +303,11 @@ class _Middleman:
                 log.info("stop received: %s", msg.reason)
                 self.stop_flag.set()
                 return True
+            if isinstance(msg, wire.Diverged) and (self.diverged is None
+                                                   or msg.tick < self.diverged.tick):
+                log.warning("the %s diverged at tick %d (%s): the run ends there",
+                            msg.site, msg.tick, msg.reason)
+                self.diverged = msg
         return False
 
     def _loop(self, start_msg: bytes, *, grace_s: float, batch_period_s: float) -> int:
@@ -369,7 +378,8 @@ class _Middleman:
         return self.dirs[direction_out(role)]
 
     def _site_complete(self, role: Site) -> bool:
-        return self._dir_from(role).newest_seq >= self.n_ticks - 1
+        """It sent its last sample, or it left after the run diverged (it ran to the end)."""
+        return self.diverged is not None or self._dir_from(role).newest_seq >= self.n_ticks - 1
 
     def _flush_batches(self) -> None:
         for d in self.dirs.values():

@@ -1,12 +1,25 @@
 """PyBullet's silent 100 rad/s joint velocity clamp is lifted (teleop.robot.arm, FACTS.md): a
-fast joint keeps its speed, so a runaway loop diverges visibly instead of sitting at 100."""
+fast joint keeps its speed, so a runaway loop diverges visibly instead of sitting at 100; and a
+loop that reaches the lifted clamp (or goes non-finite) is a divergence, a stop both sites
+make together (issue 11, item 5)."""
 
 from __future__ import annotations
 
+import json
+import math
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pybullet as p
+import pytest
+from helpers import teleop
 
+from teleop.plan import make_plan
 from teleop.robot.arm import MAX_JOINT_VELOCITY_RAD_S, Robot
+from teleop.scenario import load_scenario
+from teleop.site.engine import NoAgent, SiteEngine
+from teleop.site.loop import run_single
 
 
 def _speed_after_one_step(rb: Robot) -> np.ndarray:
@@ -27,3 +40,79 @@ def test_a_joint_faster_than_100_rad_s_keeps_its_speed() -> None:
             p.changeDynamics(rb.body_id, j, maxJointVelocity=100.0,
                              physicsClientId=rb.client_id)
         assert np.allclose(_speed_after_one_step(rb), 100.0)
+
+
+# --------------------------------------------------------------------------------------------
+# divergence (issue 11, item 5): a joint at the lifted clamp, or a value gone non-finite, is
+# the tick the loop diverged at; the run stops there, both sites together
+# --------------------------------------------------------------------------------------------
+
+RUNAWAY = Path(__file__).parent / "scenarios" / "runaway_certified.toml"
+
+
+def _engine(rb: Robot, plan: Any) -> SiteEngine:
+    return SiteEngine(plan, "master", rb, NoAgent(plan.n), 16)
+
+
+def test_the_engine_names_the_first_tick_at_the_clamp() -> None:
+    plan = make_plan(load_scenario(RUNAWAY, {}))
+    with Robot(plan.scenario.s.robot.urdf, time_step_s=plan.dt_s) as rb:
+        eng = _engine(rb, plan)
+        held = eng.initial_remote()
+        eng.tick(0, held)
+        assert eng.diverged is None
+        rb.reset(list(plan.q0["master"]), [0.0, -MAX_JOINT_VELOCITY_RAD_S])
+        eng.tick(1, held)
+        assert eng.diverged is not None and eng.diverged[0] == 1
+        assert "velocity clamp" in eng.diverged[1]
+        eng.tick(2, held)
+        assert eng.diverged[0] == 1  # the first one is kept
+
+
+def test_the_engine_names_a_non_finite_state() -> None:
+    plan = make_plan(load_scenario(RUNAWAY, {}))
+    with Robot(plan.scenario.s.robot.urdf, time_step_s=plan.dt_s) as rb:
+        eng = _engine(rb, plan)
+        rb.reset(list(plan.q0["master"]), [math.nan, 0.0])
+        eng.tick(0, eng.initial_remote())
+        assert eng.diverged is not None and eng.diverged[0] == 0
+        assert eng.diverged[1].startswith("non-finite"), eng.diverged
+
+
+def test_a_runaway_is_no_divergence_until_a_joint_reaches_the_clamp() -> None:
+    """In-process (no network): the first tick the engine would stop at is the first whose
+    row has a joint at the clamp; none before it."""
+    plan = make_plan(load_scenario(RUNAWAY, {}))
+    view = run_single(plan).view
+    top = np.maximum(np.abs(view.master["qd"]).max(axis=1), np.abs(view.slave["qd"]).max(axis=1))
+    first = int(np.argmax(top >= MAX_JOINT_VELOCITY_RAD_S))
+    assert top[first] >= MAX_JOINT_VELOCITY_RAD_S and np.all(top[:first] < 1e4) and first > 0
+
+
+@pytest.mark.slow
+def test_a_diverging_lockstep_run_is_a_stop_both_sites_make(tmp_path: Path) -> None:
+    """Three processes: the runaway reaches the clamp; the run ends there with its summary
+    (diverged, which site and tick, the bound broken, the speed premise named), exit 0 by
+    run_exit_code, no lost peer, no sample rejected as non-finite."""
+    plan = make_plan(load_scenario(RUNAWAY, {}))
+    view = run_single(plan).view
+    top = {s: np.abs(getattr(view, s)["qd"]).max(axis=1) for s in ("master", "slave")}
+    first = {s: int(np.argmax(top[s] >= MAX_JOINT_VELOCITY_RAD_S)) for s in top}
+    out = tmp_path / "s.json"
+    p = teleop("run", str(RUNAWAY), "--duration", "2", "--quiet", "--summary-json", str(out),
+               check=False, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(out.read_text())
+    assert s["diverged"] is True
+    d = s["divergence"]
+    # lockstep is deterministic: the same tick as in-process, by the site that got there first
+    assert d["tick"] == min(first.values()) and first[d["site"]] == d["tick"], (d, first)
+    assert "velocity clamp" in d["reason"]
+    assert s["ticks"] == d["tick"] + 1 and s["complete"] and s["telemetry_missing_ticks"] == 0
+    for site in ("master", "slave"):
+        assert s["timing"][site]["ticks"] >= d["tick"] + 1
+    assert s["certified_bound_broken"] is True and s["broken_premises"][0] == "speed"
+    assert f"diverged: the {d['site']} at tick {d['tick']}" in p.stderr
+    assert "lost" not in p.stderr and "stopping the others" not in p.stderr
+    for direction in s["network"].values():
+        assert "non_finite" not in direction["rejected_by_reason"]

@@ -109,6 +109,8 @@ def test_control_round_trips() -> None:
     cases: list[tuple[bytes, object]] = [
         (wire.encode_hello(**kw, role="master", pid=42, host="h"), wire.Hello("master", 42, "h")),
         (wire.encode_stop(**kw, reason="done"), wire.Stop("done")),
+        (wire.encode_diverged(**kw, site="slave", tick=7, reason="non-finite torque"),
+         wire.Diverged("slave", 7, "non-finite torque")),
         (wire.encode_ping(**kw, t_client_ns=123), wire.Ping(123)),
         (wire.encode_pong(**kw, t_client_ns=1, t_server_ns=-2), wire.Pong(1, -2)),
     ]
@@ -169,6 +171,15 @@ def test_control_rejects() -> None:
     assert ctl({**start, "dt_s": 0.0, "min_ticks": good_mt}) == "bad_schema"
     assert ctl({**start, "clock": "fast", "min_ticks": good_mt}) == "bad_schema"
     assert ctl({"kind": "stop", "reason": 5}) == "bad_schema"
+    div = {"kind": "diverged", "site": "master", "tick": 3, "reason": "r"}
+    assert isinstance(wire.decode_control(pack({"v": wire.WIRE_VERSION, "run": RUN,
+                                                "tok": TOK, **div}), **kw), wire.Diverged)
+    for bad in ({"site": "netem"}, {"site": 1}, {"tick": -1}, {"tick": 2.0}, {"tick": "3"},
+                {"tick": True}, {"reason": None}, {"reason": "x" * 1025}, {"extra": 1}):
+        assert ctl({**div, **bad}) == "bad_schema", bad
+    assert ctl({k: v for k, v in div.items() if k != "tick"}) == "bad_schema"
+    # a stop with a divergence's keys is neither
+    assert ctl({**div, "kind": "stop"}) == "bad_schema"
     assert ctl({"kind": "netstats", "dir": "sideways", "stats": {}}) == "bad_schema"
     assert reason(wire.decode_control(b"\xc1", **kw)) == "not_msgpack"
     assert reason(wire.decode_control(wire.encode_stop(run="x", token=TOK, reason=""), **kw)) == (

@@ -1,5 +1,7 @@
 """Fuzz of the two decoders production uses: `decode_samples` (the middleman's uplink) and
-`decode_delivers` (the site's downlink), 10,000 cases each, batches of 1 to 9 rows included.
+`decode_delivers` (the site's downlink), 10,000 cases each, batches of 1 to 9 rows included;
+and of `decode_control` on the stop key (`stop` and `diverged`), which every site and the
+middleman read, 5,000 cases.
 
 Four kinds of payload: random bytes; a valid message of either kind with one byte replaced; a
 valid message with its keys perturbed (dropped, added, or given values of random types: bins
@@ -194,3 +196,61 @@ def test_fuzz_decode_delivers(case: tuple[str, bytes]) -> None:
         obj = msgpack.unpackb(buf)
         assert (d.seq, d.horizon, d.release_tick) == (obj["seq"], obj["horizon"],
                                                       obj["release_tick"])
+
+
+_STOP_KEYS = ["v", "kind", "run", "tok", "site", "tick", "reason"]
+
+
+def stop_key_map(r: random.Random) -> dict[str, Any]:
+    """A valid `diverged` or `stop` message, as a map."""
+    m: dict[str, Any] = {"v": wire.WIRE_VERSION, "run": RUN, "tok": TOK}
+    if r.random() < 0.7:
+        m.update(kind="diverged", site=r.choice(["master", "slave"]),
+                 tick=r.randrange(0, 2**40), reason=r.choice(["", "non-finite torque", "x" * 1024]))
+    else:
+        m.update(kind="stop", reason=r.choice(["", "peer_lost:slave"]))
+    return m
+
+
+def stop_key_payload(seed: int) -> tuple[str, bytes]:
+    r = random.Random(seed)
+    m = stop_key_map(r)
+    what = r.choice(["valid", "perturbed", "mutated"])
+    if what == "perturbed":
+        for _ in range(r.randrange(1, 4)):
+            key = r.choice(_STOP_KEYS)
+            if r.random() < 0.2:
+                m.pop(key, None)
+            else:
+                m[key] = r.choice([_random_value(r), "diverged", "stop", "x" * 1025, -1,
+                                   2**63, "netem", 7.0])
+    b = pack(m)
+    if what == "mutated":
+        ba = bytearray(b)
+        ba[r.randrange(len(ba))] = r.randrange(256)
+        b = bytes(ba)
+    return what, b
+
+
+@pytest.mark.slow
+@settings(max_examples=5_000, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32).map(stop_key_payload))
+def test_fuzz_decode_control_on_the_stop_key(case: tuple[str, bytes]) -> None:
+    """Whatever arrives on the stop key decodes to a well-formed Stop or Diverged, or to a
+    known reject; a valid one decodes to what was encoded."""
+    what, buf = case
+    m = wire.decode_control(buf, run=RUN, token=TOK)
+    if not accepted(what, m):
+        return
+    if isinstance(m, wire.Diverged):
+        assert m.site in ("master", "slave") and type(m.tick) is int and 0 <= m.tick < 2**63
+        assert type(m.reason) is str and len(m.reason) <= 1024
+    elif not isinstance(m, wire.Stop):  # a perturbed kind can name another control message
+        assert what != "valid" and isinstance(m, wire.Control), m
+    if what == "valid":
+        obj = msgpack.unpackb(buf)
+        if obj["kind"] == "diverged":
+            assert m == wire.Diverged(obj["site"], obj["tick"], obj["reason"])
+        else:
+            assert m == wire.Stop(obj["reason"] or "")

@@ -220,7 +220,11 @@ def cmd_run(a: argparse.Namespace) -> int:
             shutil.rmtree(work, ignore_errors=True)
         finish_recording(rec, summary, serve=bool(a.serve))
     hand_over(a, summary, rec)
-    if not summary.get("sites_complete", True):
+    div = summary.get("divergence")
+    if div:  # a stop both sites made together, with its summary: never a lost peer
+        print(f"teleop: the run diverged: the {div['site']} at tick {div['tick']} "
+              f"({div['reason']}); both sites stopped there", file=sys.stderr)
+    elif not summary.get("sites_complete", True):
         return EXIT_PEER
     if not summary.get("complete", True):
         print(f"teleop: the summary is partial: {summary['telemetry_missing_ticks']} ticks of "

@@ -1,5 +1,5 @@
 """Versioned msgpack messages: the envelope every message carries, the reject reasons, and the
-control messages (hello, start, stop, ping, pong, netrec, netstats).
+control messages (hello, start, stop, diverged, ping, pong, netrec, netstats).
 
 The proxy samples themselves (`samples` up, `delivers` down) are in `teleop.net.samples`, on
 the envelope defined here. Decoders never raise on arbitrary bytes: they return the message or a
@@ -14,6 +14,8 @@ keys (a map must hold exactly these keys):
               clock "wall"|"lockstep", seed int, n_ticks int, min_ticks {"master_to_slave": int,
               "slave_to_master": int} (lockstep lookahead per direction, >= 1)
     stop      reason str
+    diverged  site "master"|"slave", tick int, reason str  (on the stop key: the run ends after
+              `tick`, both sites together; see below)
     ping      t_client_ns int
     pong      t_client_ns int, t_server_ns int
     netrec    dir, seq [int], t_send_s [float], t_recv_s [float], delays_s [[float]] ([] = lost),
@@ -23,6 +25,12 @@ keys (a map must hold exactly these keys):
 
 Version 2 carries one sample format each way; a message of any other version (version 1 had
 four sample formats) is `bad_version`, and counted as such by the receiver.
+
+`diverged` (added within version 2: no existing message changed, and a receiver that predates
+it rejects it as `bad_schema`, an unknown kind, as it always rejected unknown kinds) is the stop
+of a diverging run (issue 11, item 5): the site whose state, torque or proxy went non-finite or
+whose joint reached the velocity clamp at tick `tick` says so; the other site runs up to that
+tick and stops, the middleman forwards until both have left, and neither counts as lost.
 
 Reject reasons: `not_msgpack`, `bad_version`, `bad_schema` (missing/extra keys, wrong types,
 wrong kind or src), `bad_length`, `non_finite`, `wrong_run`, `bad_token`, `stale_seq` (applied by
@@ -40,7 +48,7 @@ from typing import Any, Final, Literal, TypeAlias, get_args
 
 import msgpack
 
-from teleop.net.roles import DIRECTIONS, Direction
+from teleop.net.roles import DIRECTIONS, SITES, Direction
 
 WIRE_VERSION: Final = 2
 
@@ -94,6 +102,13 @@ class Stop:
 
 
 @dataclass(frozen=True, slots=True)
+class Diverged:
+    site: str
+    tick: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
 class Ping:
     t_client_ns: int
 
@@ -125,7 +140,7 @@ class NetStats:
     stats: dict[str, Any]
 
 
-Control: TypeAlias = Hello | Start | Stop | Ping | Pong | NetRecords | NetStats
+Control: TypeAlias = Hello | Start | Stop | Diverged | Ping | Pong | NetRecords | NetStats
 
 # ------------------------------------------------------------------------------------------------
 # the envelope (shared with teleop.net.samples)
@@ -249,6 +264,12 @@ def encode_stop(*, run: str, token: str, reason: str) -> bytes:
     return pack(obj)
 
 
+def encode_diverged(*, run: str, token: str, site: str, tick: int, reason: str) -> bytes:
+    obj = envelope("diverged", run, token)
+    obj.update(site=site, tick=int(tick), reason=reason)
+    return pack(obj)
+
+
 def encode_ping(*, run: str, token: str, t_client_ns: int) -> bytes:
     obj = envelope("ping", run, token)
     obj["t_client_ns"] = int(t_client_ns)
@@ -317,6 +338,7 @@ _CONTROL_KEYS: Final[dict[str, frozenset[str]]] = {
     "hello": frozenset({"role", "pid", "host"}),
     "start": frozenset({"t0_ns", "dt_s", "clock", "seed", "n_ticks", "min_ticks"}),
     "stop": frozenset({"reason"}),
+    "diverged": frozenset({"site", "tick", "reason"}),
     "ping": frozenset({"t_client_ns"}),
     "pong": frozenset({"t_client_ns", "t_server_ns"}),
     "netrec": frozenset(
@@ -338,7 +360,8 @@ _ENVELOPE_KEYS: Final = frozenset({"v", "kind", "run", "tok"})
 
 
 def decode_control(buf: Buffer, *, run: str, token: str) -> Control | Reject:
-    """Decode any non-sample message: hello, start, stop, ping, pong, netrec, netstats."""
+    """Decode any non-sample message: hello, start, stop, diverged, ping, pong, netrec,
+    netstats."""
     env = open_envelope(buf, run=run, token=token)
     if isinstance(env, Reject):
         return env
@@ -388,6 +411,17 @@ def _control_body(kind: str, env: dict[str, Any]) -> Control | Reject:
     if kind == "stop":
         reason = _str_field(env, "reason", 1024)
         return reason if isinstance(reason, Reject) else Stop(reason=reason)
+    if kind == "diverged":
+        site = env["site"]
+        if site not in SITES:
+            return Reject("bad_schema", f"site {site!r:.40}")
+        tick = _int_field(env, "tick")
+        if isinstance(tick, Reject):
+            return tick
+        why = _str_field(env, "reason", 1024)
+        if isinstance(why, Reject):
+            return why
+        return Diverged(site=site, tick=tick, reason=why)
     if kind == "ping":
         tc = _int_field(env, "t_client_ns", lo=-(2**63))
         return tc if isinstance(tc, Reject) else Ping(t_client_ns=tc)

@@ -14,6 +14,7 @@ from teleop.net.roles import DIRECTIONS, SITES
 from teleop.observe.joiner import LiveJoiner
 from teleop.observe.summary import build_summary
 from teleop.observe.telemetry import JointView, SiteTrace, decode_tele
+from teleop.observe.verdict import divergence_of
 from teleop.plan import Plan
 
 
@@ -174,4 +175,5 @@ def live_summary(plan: Plan, view: JointView, finals: Mapping[str, Mapping[str, 
         bool(finals.get("slave", {}).get("complete"))
     return build_summary(plan, view, network=network_of(finals, netstats),
                          timing=timing_of(finals, len(view.t) * plan.dt_s, wall_time_s, sites),
-                         safe_hold=safe_hold, sites_complete=sites_complete)
+                         safe_hold=safe_hold, sites_complete=sites_complete,
+                         divergence=divergence_of(finals))

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from teleop.observe.telemetry import Arr, JointView
-from teleop.observe.verdict import broken_premises, certified_bound_broken
+from teleop.observe.verdict import broken_premises, certified_bound_broken, with_divergence
 from teleop.plan import Plan
 from teleop.theory.lyapunov import V_theorem1, V_theorem2
 
@@ -178,8 +178,12 @@ def _age_over(recv: Any, plan: Plan, sender: str) -> Arr:
 def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
                   timing: Mapping[str, Any], safe_hold: Mapping[str, Any] | None,
                   sites_complete: bool | None, missing_fields: Mapping[str, Any] | None = None,
-                  clock: str | None = None, seed: int | None = None) -> dict[str, Any]:
+                  clock: str | None = None, seed: int | None = None,
+                  divergence: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A run's summary: ``summarize`` and how complete the run and its telemetry are.
+
+    ``divergence``: where the run diverged (``verdict.divergence_of``): it ended after that
+    tick, so the ticks expected are those up to it (one site's rows past it are no gap).
 
     ``sites_complete``: the sites' own word that they ran every tick (None where nobody kept
     it: a recording without the live summary). ``missing_fields``: per site, the fields whose
@@ -198,6 +202,11 @@ def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
     out["sites_complete"] = sites_complete
     n_expected = plan.scenario.s.run.n_ticks
     out["telemetry_missing_ticks"] = max(0, n_expected - len(view.t)) + view.missing_ticks
-    out["complete"] = sites_complete is not False and out["telemetry_missing_ticks"] == 0 \
+    with_divergence(out, divergence)
+    if divergence is not None:
+        out["telemetry_missing_ticks"] = max(0, int(divergence["tick"]) + 1 - len(view.t))
+    # a diverged run is whole when its telemetry is, up to the tick it ended after
+    out["complete"] = (sites_complete is not False or divergence is not None) \
+        and out["telemetry_missing_ticks"] == 0 \
         and not any(missing_fields.values() if missing_fields else ())
     return out

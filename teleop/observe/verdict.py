@@ -79,6 +79,28 @@ def broken_premises(violations: Mapping[str, int], plan: Plan, hold_ticks: int) 
     return [p for p in PREMISES if hit[p]]
 
 
+def divergence_of(finals: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The earliest divergence the sites' final reports name (``{site, tick, reason}``), or
+    None: a diverging run ends after that tick, both sites together (teleop.site.process)."""
+    found = [f["diverged"] for f in finals.values()
+             if isinstance(f, Mapping) and isinstance(f.get("diverged"), Mapping)]
+    if not found:
+        return None
+    d = min(found, key=lambda x: (int(x.get("tick", 0)), str(x.get("site", ""))))
+    return {"site": d.get("site"), "tick": int(d.get("tick", 0)), "reason": d.get("reason")}
+
+
+def with_divergence(summary: dict[str, Any], divergence: Mapping[str, Any] | None) -> None:
+    """The summary's ``diverged`` (bool) and ``divergence`` (which site, which tick, why). The
+    diverging tick counts as a broken certified bound: a certified run that diverged broke
+    its bound, whatever the telemetry of that tick shows (issue 11, item 5); the exit code
+    then follows ``certificate_failed``."""
+    summary["diverged"] = divergence is not None
+    summary["divergence"] = dict(divergence) if divergence is not None else None
+    if divergence is not None and summary.get("certified_bound_broken") is False:
+        summary["certified_bound_broken"] = True
+
+
 def certificate_failed(summary: Mapping[str, Any]) -> bool:
     """A certified bound broke while every premise held: the certificate itself was wrong
     (``teleop run`` exits 1; ``teleop sweep`` records the run as a result)."""

@@ -26,7 +26,7 @@ from teleop.control.base import Observation, Remote, make_controller
 from teleop.net.roles import Site, other
 from teleop.observe.telemetry import TraceBuffer
 from teleop.plan import Plan
-from teleop.robot.arm import Robot
+from teleop.robot.arm import MAX_JOINT_VELOCITY_RAD_S, Robot
 from teleop.theory.gains import Vec
 from teleop.theory.lyapunov import V2Accumulator
 
@@ -120,6 +120,20 @@ class ReleaseBuffer:
         return self.held
 
 
+def _diverging(q: Any, qd: Any, cmd: list[float], out: Remote) -> str | None:
+    """Why tick k diverged: a state, torque or proxy value gone non-finite, or a joint at
+    PyBullet's (lifted) velocity clamp, where it is pinned (teleop.robot.arm); None if neither
+    (a speed whose norm, not any joint, reaches the clamp, or a sum that overflowed)."""
+    for name, v in (("position", q), ("velocity", qd), ("torque", cmd),
+                    ("proxy", [*out.q, *out.qd])):
+        if not all(math.isfinite(x) for x in v):
+            return f"non-finite {name}"
+    top = max(abs(x) for x in qd)
+    if top >= MAX_JOINT_VELOCITY_RAD_S:
+        return f"a joint at {top:.0f} rad/s, the velocity clamp"
+    return None
+
+
 class SiteEngine:
     def __init__(self, plan: Plan, site: Site, robot: Robot, agent: Agent,
                  trace_capacity: int) -> None:
@@ -138,6 +152,9 @@ class SiteEngine:
         self.buf = TraceBuffer(site, self.n, trace_capacity)
         self.counts = {"saturated": 0, "speed_over": 0, "joint_limit": 0, "age_over_dbar": 0}
         self.hold_damping = sc.run.hold_damping_nms
+        # the first tick at which the loop diverged and why (issue 11, item 5): see `_diverging`
+        self.diverged: tuple[int, str] | None = None
+        self._div_qd2 = MAX_JOINT_VELOCITY_RAD_S * MAX_JOINT_VELOCITY_RAD_S
         # constants of the per-tick checks, computed once (the same floats as written inline)
         self._g_scale = 1.0 + self.grav_err
         vbar = plan.vbar[site]
@@ -252,6 +269,13 @@ class SiteEngine:
         self.buf.put(k, [*q, *qd, *out.q, *out.qd, *tau, *ext_l, *cmd, *remote.q,
                          *chain.from_iterable(M)],
                      (age, v2, sat, speed_over, jl, ext_norm, False, period_s, hold))
+        # one float test per tick; the reason only when it fails (NaN fails `<` too)
+        if self.diverged is None and not (
+                obs.qd2 < self._div_qd2
+                and math.isfinite(sum(q) + sum(cmd) + sum(out.q) + sum(out.qd))):
+            why = _diverging(q, qd, cmd, out)
+            if why is not None:
+                self.diverged = (k, why)
         return out
 
     def mark_overrun(self, k: int, late: bool) -> None:

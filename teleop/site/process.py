@@ -8,6 +8,12 @@ Per tick k (THEORY.md, "what the continuous-time theory leaves out"):
   3. publish the own sample stamped t_k (the state the controller used) to the middleman;
   4. every ``TELE_BATCH`` ticks, publish the telemetry batch, undelayed, on ``tele/<site>``.
 
+A diverging loop (SiteEngine.diverged: a state, torque or proxy value non-finite, or a joint at
+the velocity clamp) is a stop both sites make together, not a lost peer (issue 11, item 5): the
+site announces `diverged` (its tick) on the stop key and ends after that tick without publishing
+its sample; the other site runs up to the same tick and ends; both exit 0, their final reports
+carry the divergence, and the summary says ``diverged: true``.
+
 Lockstep (deterministic): tick k runs only when the middleman has said that the inbound stream is
 complete up to k (its ``horizon``: every sample with release tick <= horizon has been delivered,
 lost ones included). A channel whose delay is at least m ticks lets a site run m ticks ahead of
@@ -17,6 +23,7 @@ Wall: absolute deadlines at ``t0 + k dt`` (Pacer); the age at use is measured on
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import sys
@@ -128,7 +135,9 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             closers.append(ctl)
             stopbox_raw = link.Mailbox(ses, keys.stop)
             closers.append(stopbox_raw)
-            stopbox = StopSignal(stopbox_raw, opts.run_id, opts.token)
+            stop_pub = link.Publisher(ses, keys.stop, priority=link.PRIORITY_CONTROL)
+            closers.append(stop_pub)
+            stopbox = StopSignal(stopbox_raw, opts.run_id, opts.token, stop_pub)
             watch = link.PeerWatch(ses, keys.alive_any)
             closers.append(watch)
             tx = link.Publisher(ses, keys.tx(direction_out(role)))
@@ -236,6 +245,9 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     status = 0
     try:
         for k in range(N):
+            if stopbox.past_end(k):
+                log(opts, f"stopped at tick {k}: {stopbox.said_diverged()}")
+                break
             if stop.is_set() or stopbox.reason():
                 log(opts, f"stopped at tick {k}" + (f": {stopbox.reason()}"
                                                      if stopbox.reason() else ""))
@@ -261,7 +273,7 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                         if horizon > h0:  # progress (garbage on the key is no progress)
                             last = time.monotonic()
                         continue
-                    if stop.is_set() or stopbox.reason():
+                    if stop.is_set() or stopbox.reason() or stopbox.past_end(k):
                         break
                     lost = [key.rsplit("/", 1)[-1] for key in peer_keys if key in watch.lost]
                     if lost:
@@ -270,6 +282,9 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                         raise PeerLost(f"{role}: no data from the middleman for "
                                        f"{STALL_TIMEOUT_S:.0f} s at tick {k}")
                 wait_s += time.perf_counter() - t_wait0
+                if horizon < k and stopbox.past_end(k):
+                    log(opts, f"stopped at tick {k}: {stopbox.said_diverged()}")
+                    break
                 if horizon < k:  # stopped while waiting
                     status = 130 if stop.is_set() else 3
                     log(opts, f"stopped at tick {k}: {stopbox.reason() or 'signal'}")
@@ -286,6 +301,15 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 assert t_now is not None
                 coupling, held = guard.check(k, t_now, held)
             out = eng.tick(k, held, period_s=period, t_now_s=t_now, coupling=coupling)
+            if eng.diverged is not None:
+                # its row is written; its sample is sent only if it is finite (the other site
+                # never needs it: it ends at this tick, and a delay is at least one tick)
+                if math.isfinite(sum(out.q) + sum(out.qd)):
+                    batcher.add(k, k * dt, out.q, out.qd)
+                stopbox.announce(role, *eng.diverged)
+                log(opts, f"diverged at tick {k} ({eng.diverged[1]}): stopping both sites")
+                k += 1  # tick k ran
+                break
             batcher.add(k, k * dt, out.q, out.qd)
             if len(batcher) >= batch_ticks:
                 tl.record("flush", "", k)
@@ -322,6 +346,9 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             "lockstep_wait_s": wait_s,
             "hold_events": guard.events,
             "hold_ticks": guard.ticks,
+            # the earliest divergence this site knows of (its own or the other's): the run
+            # ended after that tick (None: it did not diverge)
+            "diverged": stopbox.divergence(),
         }
         tele.put(encode_tele(run=run, token=tok, site=role, final=final))
         tl.write()
@@ -353,19 +380,52 @@ def _linger(token: link.Token, watch: link.PeerWatch, stopbox: StopSignal,
 
 
 class StopSignal:
-    """The run's stop message (ctl/stop): only a valid one of this run counts."""
+    """The run's stop messages (ctl/stop): only a valid one of this run counts. A `stop` ends
+    the run at once (a lost peer); a `diverged` ends it after its tick (the earliest one)."""
 
-    def __init__(self, box: link.Mailbox, run: str, token: str) -> None:
-        self.box, self.run, self.token = box, run, token
+    def __init__(self, box: link.Mailbox, run: str, token: str,
+                 pub: link.Publisher | None = None) -> None:
+        self.box, self.run, self.token, self.pub = box, run, token, pub
         self._reason: str | None = None
+        self._diverged: wire.Diverged | None = None
 
-    def reason(self) -> str | None:
-        if self._reason is None and len(self.box):
+    def _poll(self) -> None:
+        if len(self.box):
             for raw in self.box.drain():
                 m = wire.decode_control(raw, run=self.run, token=self.token)
-                if isinstance(m, wire.Stop):
+                if isinstance(m, wire.Stop) and self._reason is None:
                     self._reason = m.reason or "stop"
+                elif isinstance(m, wire.Diverged):
+                    self._note(m)
+
+    def _note(self, m: wire.Diverged) -> None:
+        if self._diverged is None or m.tick < self._diverged.tick:
+            self._diverged = m
+
+    def reason(self) -> str | None:
+        self._poll()
         return self._reason
+
+    def past_end(self, k: int) -> bool:
+        """Tick k lies after the divergence announced (this run ends before it)."""
+        self._poll()
+        return self._diverged is not None and k > self._diverged.tick
+
+    def announce(self, site: str, tick: int, reason: str) -> None:
+        """This site diverged at `tick`: tell the others (and remember it)."""
+        self._note(wire.Diverged(site=site, tick=tick, reason=reason))
+        if self.pub is not None:
+            self.pub.put(wire.encode_diverged(run=self.run, token=self.token, site=site,
+                                              tick=tick, reason=reason))
+
+    def divergence(self) -> dict[str, Any] | None:
+        self._poll()
+        d = self._diverged
+        return None if d is None else {"site": d.site, "tick": d.tick, "reason": d.reason}
+
+    def said_diverged(self) -> str:
+        d = self._diverged
+        return "" if d is None else f"the {d.site} diverged at tick {d.tick} ({d.reason})"
 
 
 __all__ = ["SiteOptions", "run_site", "TeleopError"]
