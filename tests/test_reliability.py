@@ -1,6 +1,8 @@
-"""Reliability with real processes: garbage on every key, killed and frozen peers, SIGTERM,
-bad configuration. Bounds are generous (a loaded 2-core CI machine); the detection and shutdown
-times themselves are figures of bench/reliability.py."""
+"""Reliability with real processes: garbage on every key, killed and frozen peers, a killed
+launcher, SIGTERM, bad configuration. The frozen and killed processes are held to the goal of
+issue 14 (everything stopped within 5 s, nothing alive 10 s after a launcher died); the other
+bounds are generous (a loaded 2-core CI machine); the detection and shutdown times themselves
+are figures of bench/reliability.py."""
 
 from __future__ import annotations
 
@@ -203,18 +205,64 @@ def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
     wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
 
 
+def descendants(pid: int) -> set[int]:
+    """Every live process below `pid` (children, grandchildren, ...), from /proc."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            parent[int(d)] = int(stat.rsplit(")", 1)[-1].split()[1])
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for c, pp in parent.items():
+            if pp == p and c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def alive(pids: set[int]) -> set[int]:
+    """Those of `pids` still running (a zombie has ended: only its parent's wait is due)."""
+    out = set()
+    for p in pids:
+        try:
+            state = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[-1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            out.add(p)
+    return out
+
+
+#: the goal (issue 14): a frozen or killed process of any role, either clock, has everything
+#: stopped within this long, exit 3 naming it
+STOPPED_WITHIN_S = 5.0
+
+
 @pytest.mark.slow
-def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
-    run_id = "freeze-lockstep"
+@pytest.mark.parametrize("clock,victim", [
+    ("lockstep", "slave_site"), ("lockstep", "master_site"), ("lockstep", "netem"),
+    ("wall", "slave_site"), ("wall", "netem")])
+def test_a_frozen_process_stops_the_run_and_is_named(tmp_path, clock, victim):
+    """SIGSTOP of one child: the launcher has stopped everything within the goal's 5 s and
+    exits 3 naming it. The frozen middleman is the Zenoh router: closing the launcher's own
+    session against it used to hang the launcher until it was continued (issue 14)."""
+    run_id = f"freeze-{clock}-{victim}"
     proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--duration", "60", "--quiet",
-                                  "--run-id", run_id)
+                                  "--clock", clock, "--run-id", run_id)
     pid = None
     try:
-        pid = site_pid(run_id, "slave_site")
-        wait_ticks(ep, run_id, "slave", 500)
+        pid = site_pid(run_id, victim)
+        wait_ticks(ep, run_id, "master" if victim != "master_site" else "slave", 500)
+        kids = run_processes(run_id)
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
-        rc = proc.wait(120)
+        rc = proc.wait(60)
         took = time.monotonic() - t0
         err = proc.stderr.read()
     finally:
@@ -224,9 +272,82 @@ def test_frozen_site_in_lockstep_stops_the_others(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert rc == 3, err[-2000:]
-    assert "slave" in err
-    assert took < 60.0  # generous: the 2 s goal is a figure of bench/reliability.py
-    wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
+    name = victim.split("_")[0]
+    assert f"{name} stopped responding" in err or f"lost {name}" in err, err[-2000:]
+    assert took < STOPPED_WITHIN_S, (took, err[-2000:])
+    assert not alive(set(kids)), "the launcher left processes of the run behind"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clock,extra", [("lockstep", ()), ("wall", ("--serve",))],
+                         ids=["lockstep", "wall-serve"])
+def test_a_killed_launcher_leaves_nothing_behind(tmp_path, clock, extra):
+    """SIGKILL of `teleop run` (no handler runs): the middleman, both sites and, with
+    --serve, the web viewer (behind its watchdog) end by themselves, seen by pid."""
+    run_id = f"orphans-{clock}"
+    proc, ep = spawn_observed_run(tmp_path, str(DEMO), "--duration", "60", "--quiet",
+                                  "--clock", clock, "--run-id", run_id, *extra)
+    try:
+        wait_ticks(ep, run_id, "master", 500)
+        pids = descendants(proc.pid)
+        roles = {a[a.index("-m") + 1] for a in run_processes(run_id).values() if "-m" in a}
+        assert {"netem", "master_site", "slave_site"} <= roles
+        if extra:
+            assert len(pids) >= 5, pids  # + the watchdog and the rerun binary below it
+        t0 = time.monotonic()
+        proc.kill()
+        proc.wait(10)
+        left = pids
+        while left and time.monotonic() - t0 < 10.0:
+            left = alive(left)
+            time.sleep(0.05)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in alive(descendants(proc.pid)):  # never leave them to the next test
+            with __import__("contextlib").suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
+    assert not left, f"alive 10 s after the launcher died: {sorted(left)}"
+    assert took < STOPPED_WITHIN_S, took
+
+
+def test_a_lifeline_that_closes_stops_the_child():
+    """The child's side of the lifeline: end-of-file sets the stop flag at once; a child that
+    does not leave by itself is ended after the grace period."""
+    from teleop.lifecycle import Lifeline
+
+    code = ("import sys, threading, time\n"
+            "from teleop.lifecycle import watch_lifeline\n"
+            "stop = threading.Event()\n"
+            "watch_lifeline(int(sys.argv[1]), stop, grace_s=0.5)\n"
+            "print('up', flush=True)\n"
+            "if sys.argv[2] == 'polite':\n"
+            "    sys.exit(7 if stop.wait(30) else 0)\n"
+            "time.sleep(30)\n")
+    for how, want in (("polite", 7), ("stubborn", 3)):
+        life = Lifeline()
+        child = subprocess.Popen([sys.executable, "-c", code, str(life.fd), how], cwd=ROOT,
+                                 stdout=subprocess.PIPE, text=True, pass_fds=(life.fd,))
+        try:
+            assert child.stdout.readline().strip() == "up"
+            assert child.poll() is None  # the lifeline is open: it keeps running
+            t0 = time.monotonic()
+            life.close()
+            rc = child.wait(20)
+        finally:
+            if child.poll() is None:
+                child.kill()
+        assert rc == want, (how, rc)
+        assert time.monotonic() - t0 < 10.0
+
+
+def test_a_bad_lifeline_fd_is_one_line_exit_2():
+    p = subprocess.run([sys.executable, "-m", "netem", str(DEMO), "--lifeline-fd", "999"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60,
+                       stdin=subprocess.DEVNULL)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "--lifeline-fd 999" in p.stderr
 
 
 @pytest.mark.slow

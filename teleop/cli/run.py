@@ -42,7 +42,7 @@ LAUNCHER_LEASE_MS = 1000
 #: a child stopped (SIGSTOP, a debugger) this long is lost, whatever the clock: the sites see a
 #: frozen peer in lockstep after the lease, but in wall time they hold and wait for it (a short
 #: freeze is survived: safe hold, then re-coupling)
-FROZEN_LOST_S = 3.0
+FROZEN_LOST_S = 2.5
 
 
 def use_recorded_scenario(a: argparse.Namespace, work: Path) -> None:

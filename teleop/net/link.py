@@ -106,12 +106,11 @@ def session_config(
         conf.insert_json5("adminspace/enabled", "true")
         if lease_ms is not None:
             conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-            # a put blocked (CongestionControl.BLOCK) on a peer that reads nothing - a frozen
-            # router - holds the link open until this passes, whatever the lease says (5 s by
-            # default, measured: a SIGSTOPped middleman seen lost after 5-12 s): close it
-            # after twice the lease instead
-            conf.insert_json5("transport/link/tx/queue/congestion_control/block/"
-                              "wait_before_close", str(int(lease_ms) * 2000))
+            # Not shortened: block/wait_before_close (5 s). A put blocked (CongestionControl.
+            # BLOCK) on a peer that reads nothing - a frozen router - holds the link open that
+            # long whatever the lease says (measured: a SIGSTOPped middleman seen lost after
+            # 5-12 s); at 2 s, a loaded machine (load 17 on 2 cores) closed a live site's link
+            # mid-run. The launcher sees a frozen child itself (teleop.cli.run).
         if connect:
             # processes started by hand come up in any order: keep trying to reach the hub
             # (a client's default is to fail at once) and retry fast
