@@ -99,8 +99,9 @@ def test_a_diverging_lockstep_run_is_a_stop_both_sites_make(tmp_path: Path) -> N
     top = {s: np.abs(getattr(view, s)["qd"]).max(axis=1) for s in ("master", "slave")}
     first = {s: int(np.argmax(top[s] >= MAX_JOINT_VELOCITY_RAD_S)) for s in top}
     out = tmp_path / "s.json"
+    rrd = tmp_path / "run.rrd"
     p = teleop("run", str(RUNAWAY), "--duration", "2", "--quiet", "--summary-json", str(out),
-               check=False, timeout=180)
+               "--save", str(rrd), check=False, timeout=180)
     assert p.returncode == 0, p.stderr[-2000:]
     s = json.loads(out.read_text())
     assert s["diverged"] is True
@@ -116,3 +117,9 @@ def test_a_diverging_lockstep_run_is_a_stop_both_sites_make(tmp_path: Path) -> N
     assert "lost" not in p.stderr and "stopping the others" not in p.stderr
     for direction in s["network"].values():
         assert "non_finite" not in direction["rejected_by_reason"]
+    # the summary made again from the recording says the same
+    from teleop.recording.reader import read_recording, summarize_recording
+
+    again = summarize_recording(read_recording(rrd))
+    assert again["divergence"] == d and again["telemetry_missing_ticks"] == 0
+    assert again["certified_bound_broken"] is True

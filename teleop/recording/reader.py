@@ -258,7 +258,8 @@ def summarize_recording(data: RecordingData) -> dict[str, Any]:
                         safe_hold=stored.get("safe_hold"),
                         sites_complete=stored.get("sites_complete"),
                         missing_fields=missing_fields,
-                        clock=data.run.get("clock"), seed=data.run.get("seed"))
+                        clock=data.run.get("clock"), seed=data.run.get("seed"),
+                        divergence=stored.get("divergence"))
     expected = int(data.run.get("n_ticks") or len(view.t))
     got = len(view.t)
     out["recording"] = {
