@@ -12,25 +12,22 @@ from typing import Any
 
 from teleop.net import wire
 from teleop.net.roles import Direction
+from teleop.observe.running import Running
 
 
-def _quantiles(xs: list[float]) -> dict[str, float | int]:
-    if not xs:
+def _quantiles(r: Running) -> dict[str, float | int]:
+    """Count, min, mean and max exact; p50, p99, p999 nearest-rank, within the histogram's
+    resolution (``teleop.observe.running``: exact where a bucket holds one value)."""
+    if not r.n:
         return {"n": 0}
-    s = sorted(xs)
-    n = len(s)
-
-    def q(p: float) -> float:
-        return s[min(n - 1, max(0, math.ceil(p * n) - 1))]
-
     return {
-        "n": n,
-        "min": s[0],
-        "mean": math.fsum(s) / n,
-        "p50": q(0.5),
-        "p99": q(0.99),
-        "p999": q(0.999),
-        "max": s[-1],
+        "n": r.n,
+        "min": r.min,
+        "mean": r.mean,
+        "p50": r.nearest_rank(0.5),
+        "p99": r.nearest_rank(0.99),
+        "p999": r.nearest_rank(0.999),
+        "max": r.max,
     }
 
 
@@ -48,10 +45,11 @@ class DirectionStats:
     reordered: int = 0  # messages released before an earlier one
     late_on_arrival: int = 0  # wall: the release time had passed when the sample arrived
     undelivered_at_stop: int = 0
-    delays_s: list[float] = field(default_factory=list)  # scheduled added delay per copy
-    lateness_s: list[float] = field(default_factory=list)  # wall: actual - scheduled release
+    # running statistics, not lists: memory bounded whatever the run's length (issue 14)
+    delays_s: Running = field(default_factory=Running)  # scheduled added delay per copy
+    lateness_s: Running = field(default_factory=Running)  # wall: actual - scheduled release
     # wall: actual release - max(scheduled release, arrival): the release thread's own lateness
-    release_jitter_s: list[float] = field(default_factory=list)
+    release_jitter_s: Running = field(default_factory=Running)
     _max_release: float = -math.inf
 
     def decided(self, release_points: Sequence[float]) -> None:

@@ -36,6 +36,7 @@ from teleop.net import link, samples, wire
 from teleop.net.clocksync import ClockOffset, measure_clock_offset
 from teleop.net.roles import Site, direction_in, direction_out, other
 from teleop.net.timeline import timeline
+from teleop.observe.running import Running
 from teleop.observe.telemetry import encode_tele
 from teleop.plan import Plan
 from teleop.robot.arm import Robot
@@ -211,7 +212,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
     pacer = None if lockstep else Pacer(t0_local_ns, dt)
     peer_keys = [link.Keys(run).alive(r) for r in ("netem", src)]
     wall0 = time.monotonic()
-    periods: list[float] = []
+    # the tick periods (wall) as running quantiles: memory bounded whatever the run's length
+    periods = Running()
     wait_s = 0.0  # lockstep: blocked on the inbound horizon
     # Wall: one one-row `samples` per tick. Lockstep: the samples in batches, one message each
     # way per batch (the middleman answers a batch with one `delivers`). A batch is flushed
@@ -279,7 +281,8 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
                 start_ns, period = pacer.wait(k)
                 t_now = (start_ns - t0_local_ns) / 1e9
                 take_deliveries(rx.drain(), t_now)
-                periods.append(period)
+                if k:  # the first period is measured from nothing
+                    periods.append(period)
             held = inbox.take(k)
             coupling = 1.0
             if not lockstep:
@@ -306,13 +309,12 @@ def _loop(plan: Plan, opts: SiteOptions, rb: Robot, agent: Agent, start: wire.St
             tele.put(encode_tele(run=run, token=tok, site=role, trace=tr))
         rejects["stale_seq"] += inbox.discarded
         wall = time.monotonic() - wall0
-        per = np.asarray(periods[1:]) if len(periods) > 1 else np.zeros(0)
         final = {
             "ticks": int(k), "complete": k >= N, "wall_time_s": wall,
             "counts": dict(eng.counts), "rejected": dict(rejects),
-            "period_p50_s": float(np.percentile(per, 50)) if len(per) else None,
-            "period_p99_s": float(np.percentile(per, 99)) if len(per) else None,
-            "period_p999_s": float(np.percentile(per, 99.9)) if len(per) else None,
+            "period_p50_s": periods.percentile(50) if len(periods) else None,
+            "period_p99_s": periods.percentile(99) if len(periods) else None,
+            "period_p999_s": periods.percentile(99.9) if len(periods) else None,
             "deadline_miss_fraction": (pacer.overruns / max(1, k)) if pacer else 0.0,
             "overruns": pacer.overruns if pacer else 0,
             "used_samples": inbox.used,
