@@ -144,7 +144,7 @@ class JointView:
 
     @property
     def t(self) -> Arr:
-        return self.master.tick.astype(float) * self.dt_s
+        return np.asarray(self.master.tick.astype(float) * self.dt_s, float)
 
     @classmethod
     def join(cls, m: SiteTrace, s: SiteTrace, dt_s: float) -> JointView:

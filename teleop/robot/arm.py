@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pybullet as p
 import pybullet_data
 
 from teleop.errors import ConfigError
+from teleop.robot.stdio import native_stdout_to_stderr
 from teleop.theory.constants import christoffel_matrix, christoffel_tensor
 
 FloatArray = npt.NDArray[np.float64]
@@ -56,6 +56,21 @@ LOCK_FORCE = 1000.0
 # constructor): a speed past this is a divergence, not a motion
 MAX_JOINT_VELOCITY_RAD_S = 1e4
 GRAVITY_M_S2 = 9.81
+
+#: pybullet, imported with the first robot: its import prints a banner, which a command that never
+#: loads a robot (``--help``, a scenario error) must not print
+p: Any = None
+
+
+def pybullet() -> Any:
+    """The pybullet module (imported on first use)."""
+    global p
+    if p is None:
+        with native_stdout_to_stderr():
+            import pybullet as _p
+        p = _p
+    return p
+
 
 _EE_NAMES = ("ee", "ee_link", "end_effector", "tool", "tool0", "tcp", "grasptarget")
 
@@ -108,15 +123,19 @@ class Robot:
         if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             # A GUI client without a display kills the process with no exception (FACTS.md).
             raise ConfigError("gui=True needs a display (DISPLAY/WAYLAND_DISPLAY is not set)")
-        self._cid: int = p.connect(p.GUI if gui else p.DIRECT)
-        if self._cid < 0:
-            raise ConfigError("could not start a PyBullet client")
-        self._closed = False
-        try:
-            self._setup(time_step_s, gravity)
-        except BaseException:
-            self.close()
-            raise
+        pb = pybullet()
+        # what PyBullet's C code prints while it connects and loads (warnings about the URDF)
+        # goes to stderr, never into a command's machine-readable stdout
+        with native_stdout_to_stderr():
+            self._cid: int = pb.connect(pb.GUI if gui else pb.DIRECT)
+            if self._cid < 0:
+                raise ConfigError("could not start a PyBullet client")
+            self._closed = False
+            try:
+                self._setup(time_step_s, gravity)
+            except BaseException:
+                self.close()
+                raise
 
     def _setup(self, time_step_s: float, gravity: bool) -> None:
         cid = self._cid
