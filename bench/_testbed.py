@@ -171,7 +171,7 @@ def _run_once(scenario: str | Path, clock: str | None, duration_s: float | None,
                                                 *common], work))
         wait_ready_file(children[0].ready, 60.0, alive=children[0].proc)
         with open_session([], [listen], mode="client") as ses:
-            col = Collector(ses, run_id, token, plan, recorder=rec)
+            col = Collector(ses, run_id, token, plan, recorder=rec, keep_rows=True)
             try:
                 for role in ("master", "slave"):
                     children.append(run_cli.Child(role, [f"{role}_site", *scen, "--connect",

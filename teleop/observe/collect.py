@@ -12,7 +12,7 @@ from typing import Any
 from teleop.net import link, wire
 from teleop.net.roles import DIRECTIONS, SITES
 from teleop.observe.joiner import LiveJoiner
-from teleop.observe.summary import build_summary
+from teleop.observe.summary import SummaryAccumulator, build_summary
 from teleop.observe.telemetry import JointView, SiteTrace, decode_tele
 from teleop.plan import Plan
 
@@ -23,12 +23,17 @@ class Collector:
     telemetry is published before these subscriptions exist."""
 
     def __init__(self, session: Any, run_id: str, token: str, plan: Plan,
-                 name: str = "launcher", recorder: Any = None) -> None:
+                 name: str = "launcher", recorder: Any = None, keep_rows: bool = False) -> None:
         self.run, self.token, self.plan = run_id, token, plan
         # the observer records (never a control loop): site batches, the joint view as both
         # sites' ticks arrive, and the middleman's per-message records
         self.rec = recorder
-        self.joiner = LiveJoiner(plan.dt_s)  # used only with a recorder
+        # the summary is kept running as both sites' ticks arrive: the rows go to the
+        # recording (if any) and are not kept, so memory does not grow with the run (issue 14);
+        # `keep_rows` keeps them too, for a benchmark that wants the raw telemetry
+        self.joiner = LiveJoiner(plan.dt_s)
+        self.acc = SummaryAccumulator(plan)
+        self.keep_rows = keep_rows
         keys = link.Keys(run_id)
         self.role = f"observer-{name}"
         self.pub_hello = link.Publisher(session, keys.hello(self.role),
@@ -54,12 +59,15 @@ class Collector:
                     continue
                 site, batch, final = got
                 if batch is not None and len(batch):
-                    self.parts[site].append(batch)
+                    if self.keep_rows:
+                        self.parts[site].append(batch)
                     self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
                     if self.rec is not None:
                         self.rec.log_site_batch(batch, self.plan.dt_s)
-                        joint = self.joiner.add(batch)
-                        if joint is not None:
+                    joint = self.joiner.add(batch)
+                    if joint is not None:
+                        self.acc.add(joint)
+                        if self.rec is not None:
                             self.rec.log_joint(joint, self.plan)
                 if final is not None:
                     self.finals[site] = final
@@ -69,7 +77,8 @@ class Collector:
                 if isinstance(m, wire.NetStats):
                     self.netstats[m.direction] = m.stats
                 elif isinstance(m, wire.NetRecords):
-                    self.netrecs[d].append(m)
+                    if self.keep_rows:
+                        self.netrecs[d].append(m)
                     if self.rec is not None:
                         self.rec.log_net_records(d, m, self.plan.dt_s)
 
@@ -99,16 +108,21 @@ class Collector:
         return False
 
     def view(self) -> JointView:
+        """Every row received (only with ``keep_rows``)."""
+        if not self.keep_rows:
+            raise ValueError("the collector keeps no rows (keep_rows=False)")
         m = SiteTrace.concat(self.parts["master"])
         s = SiteTrace.concat(self.parts["slave"])
         return JointView.join(m, s, self.plan.dt_s)
 
     def summary(self, *, wall_time_s: float) -> dict[str, Any]:
         self.poll()
-        view = self.view()
-        return live_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
+        self.acc.missing_ticks = self.joiner.unmatched  # the ticks only one site has
+        return live_summary(self.plan, self.acc, self.finals, self.netstats, wall_time_s)
 
     def close(self) -> None:
+        # the Zenoh side only: the summary is made after (its spool files are unlinked
+        # temporary files, gone with the accumulator)
         for box in (*self.tele.values(), *self.net.values(), self.startbox):
             box.close()
         self.pub_hello.close()
@@ -164,7 +178,8 @@ def timing_of(finals: Mapping[str, Mapping[str, Any]], sim_s: float, wall_time_s
     return timing
 
 
-def live_summary(plan: Plan, view: JointView, finals: Mapping[str, Mapping[str, Any]],
+def live_summary(plan: Plan, view: JointView | SummaryAccumulator,
+                 finals: Mapping[str, Mapping[str, Any]],
                  netstats: Mapping[str, Mapping[str, Any]], wall_time_s: float,
                  sites: Sequence[str] = SITES) -> dict[str, Any]:
     """The summary of a run from the sites' final reports and the middleman's stats."""
@@ -173,5 +188,9 @@ def live_summary(plan: Plan, view: JointView, finals: Mapping[str, Mapping[str, 
     sites_complete = bool(finals.get("master", {}).get("complete")) and \
         bool(finals.get("slave", {}).get("complete"))
     return build_summary(plan, view, network=network_of(finals, netstats),
-                         timing=timing_of(finals, len(view.t) * plan.dt_s, wall_time_s, sites),
+                         timing=timing_of(finals, _ticks(view) * plan.dt_s, wall_time_s, sites),
                          safe_hold=safe_hold, sites_complete=sites_complete)
+
+
+def _ticks(view: JointView | SummaryAccumulator) -> int:
+    return view.n if isinstance(view, SummaryAccumulator) else len(view.t)

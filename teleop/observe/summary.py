@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import hashlib
 import math
+import tempfile
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+from teleop.observe.running import ExactSum, Running
 from teleop.observe.telemetry import Arr, JointView
-from teleop.observe.verdict import broken_premises, certified_bound_broken
+from teleop.observe.verdict import broken_premises, certified_bound_broken, is_certified
 from teleop.plan import Plan
 from teleop.theory.lyapunov import V_theorem1, V_theorem2
 
@@ -61,105 +64,225 @@ def _f(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _stats(a: Arr) -> dict[str, float | None]:
-    if len(a) == 0:
+def _stats(r: Running) -> dict[str, float | None]:
+    if len(r) == 0:
         return {"mean_s": None, "p99_s": None, "max_s": None}
-    return {"mean_s": float(np.mean(a)), "p99_s": float(np.percentile(a, 99)),
-            "max_s": float(np.max(a))}
+    return {"mean_s": r.mean, "p99_s": r.percentile(99), "max_s": r.max}
+
+
+def _max(acc: float, a: Arr) -> float:
+    """The running maximum, NaN as numpy's ``max`` has it: one NaN and the maximum is NaN."""
+    if not len(a):
+        return acc
+    m = float(np.max(a))
+    return math.nan if math.isnan(acc) or math.isnan(m) else max(acc, m)
+
+
+def _none_or(x: float) -> float | None:
+    return None if x == -math.inf else float(x)
+
+
+class SummaryAccumulator:
+    """The summary's running state: fed joined ticks in increasing order (``add``, any batch
+    sizes), it holds what the summary needs in memory bounded by the run's configuration, not its
+    length (issue 14). Exact where the summary is exact: counts, maxima, first and last values,
+    the digest; sums exactly rounded (``ExactSum``: rms and means independent of the batching);
+    the delay quantiles from ``teleop.observe.running`` (relative resolution ``RESOLUTION``).
+
+    ``trajectory_digest`` keeps its definition (sha256 of the ticks, then every q_m, then every
+    q_s): the ticks go into the hash as they come, q_m and q_s are spooled (to disk past
+    ``SPOOL_MEM_BYTES``) until the end. Without a release time, ``steady`` is the maximum of the
+    run's last second: a ring of that second's errors.
+    """
+
+    SPOOL_MEM_BYTES = 8 << 20
+
+    def __init__(self, plan: Plan) -> None:
+        self.plan = plan
+        sc = plan.scenario.s
+        self.release = sc.operator.release_s
+        self.n = 0
+        self.missing_ticks = 0  # ticks one site has and the other lacks (the joiner's count)
+        self.last_tick = -1
+        self.err_first: float | None = None
+        self.err_last: float | None = None
+        self.err_max = -math.inf
+        self.err_sq = ExactSum()
+        self.before_max = -math.inf  # the second before the release
+        self.after_max = -math.inf  # from the release on
+        self.tail: deque[tuple[float, float]] = deque(maxlen=int(round(1.0 / plan.dt_s)) + 2)
+        self.counts = dict.fromkeys(
+            ("envelope_ticks", "outside_S_I_ticks", "V_over_bound_ticks", "age_over_dbar_ticks",
+             "tau_h_over_bound_ticks", "tau_e_over_bound_ticks", "saturated_ticks",
+             "speed_over_bound_ticks", "joint_limit_ticks", "envelope_tight_ticks",
+             "velocity_limit_ticks", "hold_ticks"), 0)
+        self.tau_h_max = -math.inf
+        self.tau_e_max = -math.inf
+        self.age = {"master": Running(), "slave": Running()}  # age at use, per receiver
+        self.has_V = False
+        self.V_max = -math.inf
+        self.V_ratio_max = -math.inf
+        self.broken: bool | None = None if not is_certified(plan) else False
+        self._hash = hashlib.sha256()
+        # closed by close() (the accumulator outlives any one block)
+        self._spool = {s: tempfile.SpooledTemporaryFile(max_size=self.SPOOL_MEM_BYTES)  # noqa: SIM115
+                       for s in ("master", "slave")}
+
+    def add(self, view: JointView) -> None:
+        """Joined ticks, after every tick added before."""
+        if not len(view.master.tick):
+            return
+        plan, cert, sc = self.plan, self.plan.cert, self.plan.scenario.s
+        m, s = view.master, view.slave
+        if int(m.tick[0]) <= self.last_tick:
+            raise ValueError(f"tick {int(m.tick[0])} after tick {self.last_tick}")
+        self.last_tick = int(m.tick[-1])
+        self.n += len(m.tick)
+        self.missing_ticks += view.missing_ticks
+        t = view.t
+        err = view.error_norm()
+        if self.err_first is None:
+            self.err_first = float(err[0])
+        self.err_last = float(err[-1])
+        self.err_max = _max(self.err_max, err)
+        self.err_sq.add_all((err ** 2).tolist())
+        if self.release is not None:
+            r = self.release
+            self.after_max = _max(self.after_max, err[t >= r - 1e-12])
+            self.before_max = _max(self.before_max, err[(t >= r - 1.0 - 1e-12) & (t < r - 1e-12)])
+        else:
+            self.tail.extend(zip(t.tolist(), err.tolist(), strict=True))
+        V = lyapunov_series(view, plan)
+        b = bound_series(view, plan)
+        tol = 1e-9
+        c = self.counts
+        c["envelope_ticks"] += int(np.sum(err > b["envelope"] * (1 + tol) + 1e-12))
+        c["envelope_tight_ticks"] += int(np.sum(err ** 2 > cert.w_tight * b["V_bound"] * (1 + tol)
+                                                + 1e-12))
+        if math.isfinite(cert.r_I):
+            c["outside_S_I_ticks"] += int(np.sum(err > cert.r_I * (1 + tol) + 1e-12))
+        if V is not None:
+            c["V_over_bound_ticks"] += int(np.sum(V > b["V_bound"] * (1 + V_REL_TOL) + 1e-12))
+            self.has_V = True
+            self.V_max = _max(self.V_max, V)
+            self.V_ratio_max = _max(self.V_ratio_max, V / b["V_bound"])
+        c["age_over_dbar_ticks"] += int(np.sum(_age_over(m, plan, "slave"))
+                                        + np.sum(_age_over(s, plan, "master")))
+        c["tau_h_over_bound_ticks"] += int(np.sum(m["tau_ext_norm"]
+                                                  > sc.operator.tau_max_nm * (1 + 1e-9)))
+        c["tau_e_over_bound_ticks"] += int(np.sum(s["tau_ext_norm"]
+                                                  > sc.environment.tau_max_nm * (1 + 1e-9)))
+        c["saturated_ticks"] += int(np.sum(m["saturated"]) + np.sum(s["saturated"]))
+        c["speed_over_bound_ticks"] += int(np.sum(m["speed_over"]) + np.sum(s["speed_over"]))
+        c["joint_limit_ticks"] += int(np.sum(m["joint_limit"]) + np.sum(s["joint_limit"]))
+        # information, not a premise: the URDF's own per-joint limits (PyBullet no longer
+        # clamps at them, teleop.robot.arm)
+        c["velocity_limit_ticks"] += int(np.sum(_over_urdf_speed(m, plan))
+                                         + np.sum(_over_urdf_speed(s, plan)))
+        c["hold_ticks"] += int(np.sum(m["hold"]) + np.sum(s["hold"]))
+        self.tau_h_max = _max(self.tau_h_max, m["tau_ext_norm"])
+        self.tau_e_max = _max(self.tau_e_max, s["tau_ext_norm"])
+        # age at use of what the slave receives is the master-to-slave delay
+        self.age["slave"].add_array(s["age_s"])
+        self.age["master"].add_array(m["age_s"])
+        if self.broken is False:
+            self.broken = certified_bound_broken(view, plan, err, V, b["V_bound"])
+        self._hash.update(np.ascontiguousarray(m.tick, dtype="<i8").tobytes())
+        self._spool["master"].write(np.ascontiguousarray(m["q"], dtype="<f8").tobytes())
+        self._spool["slave"].write(np.ascontiguousarray(s["q"], dtype="<f8").tobytes())
+
+    def digest(self) -> str:
+        """``digest(view)`` of every tick added: sha256 of the ticks, then q_m, then q_s."""
+        h = self._hash.copy()
+        for site in ("master", "slave"):
+            f = self._spool[site]
+            f.seek(0)
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+            f.seek(0, 2)
+        return h.hexdigest()
+
+    def close(self) -> None:
+        for f in self._spool.values():
+            f.close()
+
+    def _steady(self) -> float | None:
+        if self.n == 0:
+            return None
+        if self.release is not None:
+            return self.before_max if self.before_max != -math.inf else self.err_last
+        t_end = self.tail[-1][0]
+        dt = self.plan.dt_s
+        win = np.array([e for t, e in self.tail if t >= t_end - 1.0 + dt / 2])
+        return _max(-math.inf, win) if len(win) else self.err_last
+
+    def summary(self, *, network: dict[str, Any] | None = None,
+                timing: dict[str, Any] | None = None, clock: str | None = None,
+                seed: int | None = None) -> dict[str, Any]:
+        plan, cert = self.plan, self.plan.cert
+        sc = plan.scenario.s
+        n = self.n
+        c = dict(self.counts)
+        hold = c.pop("hold_ticks")
+        out: dict[str, Any] = {
+            "scenario": plan.scenario.name,
+            "controller": plan.gains.type,
+            "clock": clock or sc.run.clock,
+            "seed": sc.run.seed if seed is None else seed,
+            "duration_s": float(n * plan.dt_s),
+            "control_rate_hz": sc.run.control_rate_hz,
+            "ticks": int(n),
+            "error": {
+                "max": _none_or(self.err_max),
+                "rms": math.sqrt(self.err_sq.value() / n) if n else None,
+                "final": self.err_last,
+                "initial": self.err_first,
+                "steady": self._steady(),
+                "max_after_release": _none_or(self.after_max),
+            },
+            "bounds": {
+                "feasible": cert.feasible, "feasible_paper": cert.feasible_paper,
+                "sampled_ok": cert.sampled_ok, "kappa": _f(cert.kappa), "V0": _f(cert.V0),
+                "r_I": _f(cert.r_I), "r_A": _f(cert.r_A),
+                "r_I_paper": _f(cert.r_I_paper), "r_A_paper": _f(cert.r_A_paper),
+                "r_I_tight": _f(cert.r_I_tight), "r_A_tight": _f(cert.r_A_tight),
+                "r_lin": None if cert.r_lin is None else _f(cert.r_lin),
+                "speed_ok": cert.speed_ok,
+                "drag_nms": None if cert.drag_nms is None else _f(cert.drag_nms),
+            },
+            "violations": c,
+            "torque": {
+                "tau_h_max_norm": _none_or(self.tau_h_max) if n else None,
+                "tau_e_max_norm": _none_or(self.tau_e_max) if n else None,
+                "tau_h_bound": sc.operator.tau_max_nm,
+                "tau_e_bound": sc.environment.tau_max_nm,
+            },
+            "delay": {
+                "master_to_slave": _stats(self.age["slave"]),
+                "slave_to_master": _stats(self.age["master"]),
+            },
+            "network": network or {},
+            "timing": timing or {},
+            "V": {"max": _f(self.V_max) if self.has_V and n else None,
+                  "max_ratio_to_bound": _f(self.V_ratio_max) if self.has_V and n else None},
+            "missing_ticks": self.missing_ticks,
+            "trajectory_digest": self.digest(),
+        }
+        out["certified_bound_broken"] = self.broken
+        out["broken_premises"] = broken_premises(out["violations"], plan, hold)
+        return out
 
 
 def summarize(view: JointView, plan: Plan, *, network: dict[str, Any] | None = None,
               timing: dict[str, Any] | None = None, clock: str | None = None,
               seed: int | None = None) -> dict[str, Any]:
-    sc = plan.scenario.s
-    cert = plan.cert
-    t = view.t
-    err = view.error_norm()
-    release = sc.operator.release_s
-    dt = plan.dt_s
-    if release is not None:
-        after = err[t >= release - 1e-12]
-        before = (t >= release - 1.0 - 1e-12) & (t < release - 1e-12)
-    else:
-        after = np.zeros(0)
-        before = t >= (t[-1] if len(t) else 0) - 1.0 + dt / 2 if len(t) else np.zeros(0, bool)
-    steady = err[before] if np.any(before) else err[-1:]
-    V = lyapunov_series(view, plan)
-    b = bound_series(view, plan)
-    tol = 1e-9
-    env_ticks = int(np.sum(err > b["envelope"] * (1 + tol) + 1e-12))
-    env_tight_ticks = int(np.sum(err ** 2 > cert.w_tight * b["V_bound"] * (1 + tol) + 1e-12))
-    outside_SI = int(np.sum(err > cert.r_I * (1 + tol) + 1e-12)) if math.isfinite(cert.r_I) else 0
-    V_over = 0 if V is None else int(np.sum(V > b["V_bound"] * (1 + V_REL_TOL) + 1e-12))
-    m, s = view.master, view.slave
-    out: dict[str, Any] = {
-        "scenario": plan.scenario.name,
-        "controller": plan.gains.type,
-        "clock": clock or sc.run.clock,
-        "seed": sc.run.seed if seed is None else seed,
-        "duration_s": float(len(t) * dt),
-        "control_rate_hz": sc.run.control_rate_hz,
-        "ticks": int(len(t)),
-        "error": {
-            "max": float(np.max(err)) if len(err) else None,
-            "rms": float(np.sqrt(np.mean(err ** 2))) if len(err) else None,
-            "final": float(err[-1]) if len(err) else None,
-            "initial": float(err[0]) if len(err) else None,
-            "steady": float(np.max(steady)) if len(steady) else None,
-            "max_after_release": float(np.max(after)) if len(after) else None,
-        },
-        "bounds": {
-            "feasible": cert.feasible, "feasible_paper": cert.feasible_paper,
-            "sampled_ok": cert.sampled_ok, "kappa": _f(cert.kappa), "V0": _f(cert.V0),
-            "r_I": _f(cert.r_I), "r_A": _f(cert.r_A),
-            "r_I_paper": _f(cert.r_I_paper), "r_A_paper": _f(cert.r_A_paper),
-            "r_I_tight": _f(cert.r_I_tight), "r_A_tight": _f(cert.r_A_tight),
-            "r_lin": None if cert.r_lin is None else _f(cert.r_lin),
-            "speed_ok": cert.speed_ok,
-            "drag_nms": None if cert.drag_nms is None else _f(cert.drag_nms),
-        },
-        "violations": {
-            "envelope_ticks": env_ticks,
-            "outside_S_I_ticks": outside_SI,
-            "V_over_bound_ticks": V_over,
-            "age_over_dbar_ticks": int(np.sum(_age_over(m, plan, "slave"))
-                                       + np.sum(_age_over(s, plan, "master"))),
-            "tau_h_over_bound_ticks": int(np.sum(m["tau_ext_norm"]
-                                                 > sc.operator.tau_max_nm * (1 + 1e-9))),
-            "tau_e_over_bound_ticks": int(np.sum(s["tau_ext_norm"]
-                                                 > sc.environment.tau_max_nm * (1 + 1e-9))),
-            "saturated_ticks": int(np.sum(m["saturated"]) + np.sum(s["saturated"])),
-            "speed_over_bound_ticks": int(np.sum(m["speed_over"]) + np.sum(s["speed_over"])),
-            "joint_limit_ticks": int(np.sum(m["joint_limit"]) + np.sum(s["joint_limit"])),
-            "envelope_tight_ticks": env_tight_ticks,
-            # information, not a premise: the URDF's own per-joint limits (PyBullet no longer
-            # clamps at them, teleop.robot.arm)
-            "velocity_limit_ticks": int(np.sum(_over_urdf_speed(m, plan))
-                                        + np.sum(_over_urdf_speed(s, plan))),
-        },
-        "torque": {
-            "tau_h_max_norm": float(np.max(m["tau_ext_norm"])) if len(t) else None,
-            "tau_e_max_norm": float(np.max(s["tau_ext_norm"])) if len(t) else None,
-            "tau_h_bound": sc.operator.tau_max_nm,
-            "tau_e_bound": sc.environment.tau_max_nm,
-        },
-        "delay": {
-            # age at use of what the slave receives is the master-to-slave delay
-            "master_to_slave": _stats(s["age_s"]),
-            "slave_to_master": _stats(m["age_s"]),
-        },
-        "network": network or {},
-        "timing": timing or {},
-        "V": {"max": _f(float(np.max(V))) if V is not None and len(V) else None,
-              "max_ratio_to_bound": _f(float(np.max(V / b["V_bound"])))
-              if V is not None and len(V) else None},
-        "missing_ticks": view.missing_ticks,
-        "trajectory_digest": digest(view),
-    }
-    out["certified_bound_broken"] = certified_bound_broken(view, plan, err, V, b["V_bound"])
-    out["broken_premises"] = broken_premises(out["violations"], plan,
-                                             int(np.sum(m["hold"]) + np.sum(s["hold"])))
-    return out
+    """The summary of a whole joint view (one ``SummaryAccumulator`` fed it at once)."""
+    acc = SummaryAccumulator(plan)
+    try:
+        acc.add(view)
+        return acc.summary(network=network, timing=timing, clock=clock, seed=seed)
+    finally:
+        acc.close()
 
 
 def _over_urdf_speed(tr: Any, plan: Plan) -> Arr:
@@ -175,18 +298,24 @@ def _age_over(recv: Any, plan: Plan, sender: str) -> Arr:
     return np.asarray(recv["age_s"] + plan.dt_s > dbar * (1 + 1e-9) + 1e-12)
 
 
-def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
+def build_summary(plan: Plan, view: JointView | SummaryAccumulator, *, network: Mapping[str, Any],
                   timing: Mapping[str, Any], safe_hold: Mapping[str, Any] | None,
                   sites_complete: bool | None, missing_fields: Mapping[str, Any] | None = None,
                   clock: str | None = None, seed: int | None = None) -> dict[str, Any]:
-    """A run's summary: ``summarize`` and how complete the run and its telemetry are.
+    """A run's summary: ``summarize`` (or the running ``SummaryAccumulator`` of a live run) and
+    how complete the run and its telemetry are.
 
     ``sites_complete``: the sites' own word that they ran every tick (None where nobody kept
     it: a recording without the live summary). ``missing_fields``: per site, the fields whose
     samples are missing among the ticks it has (a partial recording).
     """
-    out = summarize(view, plan, network=dict(network), timing=dict(timing), clock=clock,
-                    seed=seed)
+    if isinstance(view, SummaryAccumulator):
+        out = view.summary(network=dict(network), timing=dict(timing), clock=clock, seed=seed)
+        n_seen, missing = view.n, view.missing_ticks
+    else:
+        out = summarize(view, plan, network=dict(network), timing=dict(timing), clock=clock,
+                        seed=seed)
+        n_seen, missing = len(view.t), view.missing_ticks
     if safe_hold is not None:
         out["safe_hold"] = dict(safe_hold)
         # a hold the sites report counts even where its ticks' telemetry is missing
@@ -197,7 +326,7 @@ def build_summary(plan: Plan, view: JointView, *, network: Mapping[str, Any],
     # lease is disconnected, and what it published meanwhile is gone): say so, by how much
     out["sites_complete"] = sites_complete
     n_expected = plan.scenario.s.run.n_ticks
-    out["telemetry_missing_ticks"] = max(0, n_expected - len(view.t)) + view.missing_ticks
+    out["telemetry_missing_ticks"] = max(0, n_expected - n_seen) + missing
     out["complete"] = sites_complete is not False and out["telemetry_missing_ticks"] == 0 \
         and not any(missing_fields.values() if missing_fields else ())
     return out
