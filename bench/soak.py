@@ -1,16 +1,23 @@
-"""Soak: a long wall-clock run, memory growth and deadline misses over time.
+"""Soak: a long run's resident memory and open file descriptors per process, and whether every
+tick's telemetry arrived (issue 14).
 
-    .venv/bin/python bench/soak.py [--minutes 10] [--scenario scenarios/demo.toml]
+    .venv/bin/python bench/soak.py --clock wall --minutes 10 [--scenario scenarios/demo.toml]
+    .venv/bin/python bench/soak.py --clock lockstep --sim-minutes 60 [--save]
 
-Runs `teleop run --clock wall` for the given time with a recording, samples the resident memory
-of each of the three processes and the launcher every 10 s, and afterwards reads the recording
-back to count deadline misses (overruns) per minute and per site. Prints a table per minute and
-the memory growth per process (first minute to last).
+Runs `teleop run` for the given simulated time and samples, every `--every` seconds, the resident
+memory (VmRSS) and the number of open file descriptors of the launcher (the observer: summary and
+recording), the middleman and both sites. Prints the series, then per process the growth from the
+first sample after the warm-up (`--warmup`, 60 s of wall time) to the last, and the telemetry
+completeness of the run's summary (ticks joined against the ticks run, rows lost). Wall runs also
+read the recording back for the deadline misses per minute (`--save` is implied for them; a
+lockstep hour is not recorded unless asked: ~45 MB per minute of disk).
+Goal: RSS growth under 5 % after warm-up per process, no fd growth, 0 telemetry rows lost.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import subprocess
@@ -24,6 +31,7 @@ import numpy as np
 from teleop.procs import module_pid
 
 ROOT = Path(__file__).resolve().parents[1]
+ROLES = ("launcher", "netem", "master_site", "slave_site")
 
 
 def rss_kib(pid: int) -> int:
@@ -36,52 +44,119 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+def open_fds(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return 0
+
+
 def pids_of(run_id: str) -> dict[str, int]:
     found = {m: module_pid(run_id, m) for m in ("netem", "master_site", "slave_site")}
     return {m: p for m, p in found.items() if p is not None}
 
 
+def growth(samples: list[tuple[float, dict[str, tuple[int, int]]]], warmup_s: float) -> None:
+    first = next((s for t, s in samples if t >= warmup_s and len(s) == len(ROLES)), None)
+    last = next((s for t, s in reversed(samples) if len(s) == len(ROLES)), None)
+    if first is None or last is None:
+        print("not enough samples after the warm-up")
+        return
+    t0 = next(t for t, s in samples if s is first)
+    t1 = next(t for t, s in reversed(samples) if s is last)
+    print(f"\ngrowth from t = {t0:.0f} s to t = {t1:.0f} s (after a {warmup_s:.0f} s warm-up):")
+    print(f"  {'process':12s} {'RSS MiB':>17s} {'growth':>8s} {'fds':>9s}")
+    for k in ROLES:
+        (r0, f0), (r1, f1) = first[k], last[k]
+        g = (r1 - r0) / r0 if r0 else float("nan")
+        print(f"  {k:12s} {r0 / 1024:8.1f} {r1 / 1024:8.1f} {g:+8.2%} {f0:4d} {f1:4d}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--clock", choices=("wall", "lockstep"), default="wall")
+    ap.add_argument("--minutes", type=float, default=None, help="wall: run time (10)")
+    ap.add_argument("--sim-minutes", type=float, default=None,
+                    help="simulated time (lockstep default 60)")
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "demo.toml"))
+    ap.add_argument("--every", type=float, default=10.0, help="sampling period, s")
+    ap.add_argument("--warmup", type=float, default=60.0, help="s of wall time")
+    ap.add_argument("--save", action="store_true", help="record the run (wall: always)")
+    ap.add_argument("--timeout", type=float, default=3 * 3600.0, help="s of wall time")
     a = ap.parse_args()
-    dur = a.minutes * 60
+    minutes = a.sim_minutes or a.minutes or (10.0 if a.clock == "wall" else 60.0)
+    dur = minutes * 60
+    save = a.save or a.clock == "wall"
     run_id = f"soak-{os.getpid()}"
-    print(f"machine: {os.cpu_count()} cores, {platform.platform()}; {a.minutes} min wall run")
+    print(f"machine: {os.cpu_count()} cores, {platform.platform()}, load {os.getloadavg()[0]:.1f}"
+          f" (shared: other work runs beside); {a.clock} run of {minutes:g} simulated min of "
+          f"{Path(a.scenario).name}")
     with tempfile.TemporaryDirectory() as d:
-        rrd = Path(d) / "soak.rrd"
-        p = subprocess.Popen([sys.executable, "-m", "teleop.cli", "run", a.scenario, "--clock",
-                              "wall", "--duration", str(dur), "--quiet", "--run-id", run_id,
-                              "--save", str(rrd), "--summary-json", str(Path(d) / "s.json")],
-                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        rrd, js = Path(d) / "soak.rrd", Path(d) / "s.json"
+        cmd = [sys.executable, "-m", "teleop.cli", "run", a.scenario, "--clock", a.clock,
+               "--duration", str(dur), "--quiet", "--run-id", run_id, "--summary-json", str(js)]
+        if save:
+            cmd += ["--save", str(rrd)]
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                              text=True)
-        samples: list[tuple[float, dict[str, int]]] = []
+        samples: list[tuple[float, dict[str, tuple[int, int]]]] = []
         t0 = time.monotonic()
-        while p.poll() is None:
-            procs = pids_of(run_id)
-            procs["launcher"] = p.pid
-            samples.append((time.monotonic() - t0, {k: rss_kib(v) for k, v in procs.items()}))
-            time.sleep(10.0)
-        print(f"teleop run exited {p.returncode}")
-        from teleop.recording.reader import read_recording
+        print(f"\n{'t_s':>6s} " + " ".join(f"{k + ' MiB/fds':>22s}" for k in ROLES))
+        try:
+            while p.poll() is None:
+                if time.monotonic() - t0 > a.timeout:
+                    p.terminate()
+                    break
+                procs = pids_of(run_id)
+                procs["launcher"] = p.pid
+                row = {k: (rss_kib(v), open_fds(v)) for k, v in procs.items()}
+                t = time.monotonic() - t0
+                samples.append((t, row))
+                print(f"{t:6.0f} " + " ".join(
+                    f"{row[k][0] / 1024:15.1f} {row[k][1]:6d}" if k in row else f"{'-':>22s}"
+                    for k in ROLES), flush=True)
+                time.sleep(a.every)
+            err = p.communicate(timeout=120)[1]
+        finally:
+            if p.poll() is None:
+                p.kill()
+        wall = time.monotonic() - t0
+        print(f"\nteleop run exited {p.returncode} after {wall:.0f} s"
+              + (f": {err.strip()[-500:]}" if p.returncode else ""))
+        growth(samples, a.warmup)
+        if not js.exists():
+            print("no summary")
+            return 1
+        s = json.loads(js.read_text())
+        n_run = s["timing"]["master"]["ticks"], s["timing"]["slave"]["ticks"]
+        print(f"\ntelemetry: {s['ticks']} ticks joined of {n_run} run (master, slave); "
+              f"telemetry_missing_ticks {s['telemetry_missing_ticks']}, complete {s['complete']};"
+              f" realtime factor {s['timing']['realtime_factor']:.2f}")
+        for site in ("master", "slave"):
+            t = s["timing"][site]
+            print(f"  {site}: deadline_miss_fraction {t['deadline_miss_fraction']}, "
+                  f"period p50/p99/p99.9 {t['period_p50_s']}/{t['period_p99_s']}/"
+                  f"{t['period_p999_s']} s")
+        if save and rrd.exists():
+            print(f"recording: {rrd.stat().st_size / 2**20:.0f} MiB")
+        if a.clock == "wall" and save and rrd.exists():
+            from teleop.recording.reader import read_recording
 
-        data = read_recording(rrd)
-    print(f"\n{'minute':>6s} " + " ".join(f"{s + ' misses':>15s}" for s in ("master", "slave")))
-    per_min = {}
-    for site in ("master", "slave"):
-        tr = data.sites[site]
-        minute = (tr.tick // 60000).astype(int)
-        over = tr["overrun"]
-        per_min[site] = [float(np.mean(over[minute == m])) for m in range(minute.max() + 1)]
-    for m in range(len(per_min["master"])):
-        print(f"{m:6d} " + " ".join(f"{per_min[s][m]:15.4%}" for s in ("master", "slave")))
-    print("\nresident memory (MiB): first sample after 60 s -> last sample")
-    first = next((s for t, s in samples if t >= 60), samples[0][1] if samples else {})
-    last = samples[-1][1] if samples else {}
-    for k in sorted(last):
-        a0, a1 = first.get(k, 0) / 1024, last.get(k, 0) / 1024
-        print(f"  {k:12s} {a0:8.1f} -> {a1:8.1f}  ({a1 - a0:+.1f})")
+            data = read_recording(rrd)
+            print(f"recording rows: master {len(data.sites['master'])}, "
+                  f"slave {len(data.sites['slave'])}")
+            print(f"\n{'minute':>6s} " + " ".join(f"{x + ' misses':>15s}"
+                                                 for x in ("master", "slave")))
+            per_min = {}
+            rate = s["control_rate_hz"]
+            for site in ("master", "slave"):
+                tr = data.sites[site]
+                minute = (tr.tick // int(60 * rate)).astype(int)
+                over = tr["overrun"]
+                per_min[site] = [float(np.mean(over[minute == m]))
+                                 for m in range(minute.max() + 1)]
+            for m in range(len(per_min["master"])):
+                print(f"{m:6d} " + " ".join(f"{per_min[x][m]:15.4%}" for x in ("master", "slave")))
     return 0
 
 
