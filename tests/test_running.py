@@ -68,10 +68,15 @@ def test_nan_and_empty() -> None:
 
 
 def test_exact_sum_is_fsum() -> None:
-    xs = [1e16, 1.0, -1e16, 1e-10] * 100
-    s = ExactSum()
-    s.add_all(xs)
-    assert s.value() == math.fsum(xs) and len(s.partials) <= 4
+    rng = np.random.default_rng(3)
+    xs = [1e16, 1.0, -1e16, 1e-10] * 100 + (rng.standard_normal(5000)
+                                            * 10.0 ** rng.integers(-300, 300, 5000)).tolist()
+    s, t = ExactSum(), ExactSum()
+    s.add_all(np.array(xs))
+    for x in xs[::-1]:
+        t.add(x)
+    assert s.value() == t.value() == math.fsum(xs)
+    assert s.value() != sum(xs)  # naive summation would not do
 
 
 def test_middleman_stats_body_unchanged_in_form() -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -46,109 +45,85 @@ def _keys(a: npt.NDArray[np.float64]) -> npt.NDArray[np.int64]:
 
 
 class ExactSum:
-    """The exact sum of floats as non-overlapping partials (Shewchuk; ``math.fsum``'s own
-    algorithm): ``value()`` is the correctly rounded total, independent of order."""
+    """The exact sum of finite floats: every double is an integer mantissa times a power of two,
+    so the sum is kept as one Python integer in units of 2**-_OFF. ``value()`` is the correctly
+    rounded total (``math.fsum``'s value), independent of order and batching; ``add_all`` sums
+    a batch's mantissas per exponent in int64 (exact), a few big-integer additions per batch."""
 
-    __slots__ = ("partials",)
+    __slots__ = ("big", "inf")
+    _OFF = 1200  # 2**-1200 is below the smallest subnormal's 2**-1074 times 2**-53
+    _CHUNK = 1024  # |mantissa| < 2**53: 1024 of them sum exactly in int64
 
     def __init__(self) -> None:
-        self.partials: list[float] = []
+        self.big = 0
+        self.inf = 0.0  # the sum of the infinite values (inf, -inf or NaN: numpy's sum)
+
+    def add_inf(self, xs: npt.NDArray[np.float64]) -> None:
+        self.inf = float(self.inf + np.sum(xs))
 
     def add(self, x: float) -> None:
-        ps = self.partials
-        i = 0
-        for y in ps:
-            if abs(x) < abs(y):
-                x, y = y, x
-            hi = x + y
-            lo = y - (hi - x)
-            if lo:
-                ps[i] = lo
-                i += 1
-            x = hi
-        ps[i:] = [x]
+        if not math.isfinite(x):
+            self.add_inf(np.array([x]))
+            return
+        m, e = math.frexp(x)
+        self.big += int(m * 9007199254740992.0) << (e - 53 + self._OFF)  # m 2**53: an integer
 
-    def add_all(self, xs: Iterable[float]) -> None:
-        for x in xs:
-            self.add(float(x))
+    def add_all(self, xs: Iterable[float] | npt.NDArray[np.float64]) -> None:
+        a = np.asarray(xs if isinstance(xs, np.ndarray) else list(xs), dtype=np.float64).ravel()
+        for i in range(0, len(a), self._CHUNK):
+            m, e = np.frexp(a[i:i + self._CHUNK])
+            mi = (m * 9007199254740992.0).astype(np.int64)
+            ue, inv = np.unique(e, return_inverse=True)
+            sums = np.zeros(len(ue), np.int64)
+            np.add.at(sums, inv, mi)
+            for s, ex in zip(sums.tolist(), ue.tolist(), strict=True):
+                self.big += s << (ex - 53 + self._OFF)
 
     def value(self) -> float:
-        return math.fsum(self.partials)
+        if self.inf:
+            return self.inf
+        return self.big / (1 << self._OFF)  # int / int: correctly rounded
 
 
 class Running:
-    """Count, min, max, exact sum and the log histogram of a stream of floats."""
+    """Count, min, max, exact sum and the log histogram of a stream of floats.
+
+    The histogram is four sorted arrays (bucket key, count, smallest, largest value); single
+    values wait in a short list and are merged a block at a time, so a value costs a fraction
+    of a microsecond either way."""
+
+    _PENDING = 256
 
     def __init__(self) -> None:
-        self.n = 0
+        self._n = 0  # merged values
         self.nan = 0  # NaN values: they make min, max, mean and every quantile NaN (numpy's way)
         self.lo = math.inf
         self.hi = -math.inf
         self.sum = ExactSum()
-        # bucket key -> [count, smallest, largest]
-        self.buckets: dict[int, list[Any]] = {}
+        self._k = np.zeros(0, np.int64)
+        self._c = np.zeros(0, np.int64)
+        self._lo = np.zeros(0)
+        self._hi = np.zeros(0)
+        self._pending: list[float] = []
 
     def __len__(self) -> int:
-        return self.n
+        return self._n + len(self._pending)
+
+    @property
+    def n(self) -> int:
+        return self._n + len(self._pending)
+
+    @property
+    def buckets(self) -> dict[int, tuple[int, float, float]]:
+        """key -> (count, smallest, largest), for inspection."""
+        self._merge()
+        return {int(k): (int(c), float(a), float(b))
+                for k, c, a, b in zip(self._k, self._c, self._lo, self._hi, strict=True)}
 
     def add(self, x: float) -> None:
-        x = float(x)
-        self.n += 1
-        if x != x:
-            self.nan += 1
-            return
-        self.sum.add(x)
-        self.lo = min(self.lo, x)
-        self.hi = max(self.hi, x)
-        k = _key(x) if math.isfinite(x) else (1 << 62 if x > 0 else -(1 << 62))
-        b = self.buckets.get(k)
-        if b is None:
-            self.buckets[k] = [1, x, x]
-        else:
-            b[0] += 1
-            if x < b[1]:
-                b[1] = x
-            if x > b[2]:
-                b[2] = x
-
-    def add_array(self, a: npt.ArrayLike) -> None:
-        v = np.asarray(a, dtype=float).ravel()
-        if not len(v):
-            return
-        nan = np.isnan(v)
-        if nan.any():
-            self.n += int(nan.sum())
-            self.nan += int(nan.sum())
-            v = v[~nan]
-            if not len(v):
-                return
-        fin = np.isfinite(v)
-        if not fin.all():
-            for x in v[~fin].tolist():
-                self.add(x)
-            v = v[fin]
-            if not len(v):
-                return
-        self.n += len(v)
-        self.sum.add_all(v.tolist())
-        self.lo = min(self.lo, float(v.min()))
-        self.hi = max(self.hi, float(v.max()))
-        keys = _keys(v)
-        order = np.argsort(keys, kind="stable")
-        ks, vs = keys[order], v[order]
-        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        counts = np.diff(np.r_[starts, len(ks)])
-        mins = np.minimum.reduceat(vs, starts)
-        maxs = np.maximum.reduceat(vs, starts)
-        for k, c, lo, hi in zip(ks[starts].tolist(), counts.tolist(), mins.tolist(),
-                                maxs.tolist(), strict=True):
-            b = self.buckets.get(k)
-            if b is None:
-                self.buckets[k] = [c, lo, hi]
-            else:
-                b[0] += c
-                b[1] = min(b[1], lo)
-                b[2] = max(b[2], hi)
+        self._pending.append(float(x))
+        if len(self._pending) >= self._PENDING:
+            self._merge()
 
     # a list's two verbs, so that a list of floats can be replaced by a Running
     append = add
@@ -157,56 +132,106 @@ class Running:
         for x in xs:
             self.add(x)
 
+    def _merge(self) -> None:
+        if self._pending:
+            p, self._pending = self._pending, []
+            self.add_array(np.array(p, dtype=float))
+
+    def add_array(self, a: npt.ArrayLike) -> None:
+        v = np.asarray(a, dtype=float).ravel()
+        if not len(v):
+            return
+        if self._pending:
+            self._merge()
+        self._n += len(v)
+        nan = np.isnan(v)
+        if nan.any():
+            self.nan += int(nan.sum())
+            v = v[~nan]
+            if not len(v):
+                return
+        self.lo = min(self.lo, float(v.min()))
+        self.hi = max(self.hi, float(v.max()))
+        fin = np.isfinite(v)
+        keys = np.where(fin, _keys(np.where(fin, v, 1.0)), np.where(v > 0, 1 << 62, -(1 << 62)))
+        self.sum.add_all(v[fin])
+        if not fin.all():
+            self.sum.add_inf(v[~fin])
+        order = np.argsort(keys, kind="stable")
+        ks, vs = keys[order], v[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        uk = ks[starts]
+        counts = np.diff(np.r_[starts, len(ks)])
+        mins = np.minimum.reduceat(vs, starts)
+        maxs = np.maximum.reduceat(vs, starts)
+        idx = np.searchsorted(self._k, uk)
+        found = idx < len(self._k)
+        found[found] = self._k[idx[found]] == uk[found]
+        fi = idx[found]
+        self._c[fi] += counts[found]
+        self._lo[fi] = np.minimum(self._lo[fi], mins[found])
+        self._hi[fi] = np.maximum(self._hi[fi], maxs[found])
+        new = ~found
+        if new.any():
+            at = idx[new]
+            self._k = np.insert(self._k, at, uk[new])
+            self._c = np.insert(self._c, at, counts[new])
+            self._lo = np.insert(self._lo, at, mins[new])
+            self._hi = np.insert(self._hi, at, maxs[new])
+
     # ---- results -------------------------------------------------------------------------
     def _nan_or(self, x: float) -> float:
+        self._merge()
         return math.nan if self.nan else x
 
     @property
     def min(self) -> float:
+        self._merge()
         return self._nan_or(self.lo)
 
     @property
     def max(self) -> float:
+        self._merge()
         return self._nan_or(self.hi)
 
     @property
     def mean(self) -> float:
-        m = self.n - self.nan
+        self._merge()
+        m = self._n - self.nan
         return self._nan_or(self.sum.value() / m if m else math.nan)
 
     def at_rank(self, r: int) -> float:
         """The value of rank r (0-based) of the sorted stream: exact where its bucket holds one
         distinct value, else within RESOLUTION of it."""
+        self._merge()
         if self.nan:
             return math.nan
-        m = self.n
+        m = self._n
         if not 0 <= r < m:
             raise IndexError(f"rank {r} of {m}")
         if r == 0:
             return self.lo
         if r == m - 1:
             return self.hi
-        seen = 0
-        for k in sorted(self.buckets):
-            c, lo, hi = self.buckets[k]
-            if r < seen + c:
-                j = r - seen
-                if lo == hi or j == 0:
-                    return float(lo)
-                if j == c - 1:
-                    return float(hi)
-                return float(lo + (hi - lo) * (j / (c - 1)))
-            seen += c
-        return self.hi
+        cum = np.cumsum(self._c)
+        b = int(np.searchsorted(cum, r, side="right"))
+        c = int(self._c[b])
+        lo, hi = float(self._lo[b]), float(self._hi[b])
+        j = r - (int(cum[b]) - c)
+        if lo == hi or j == 0:
+            return lo
+        if j == c - 1:
+            return hi
+        return float(lo + (hi - lo) * (j / (c - 1)))
 
     def nearest_rank(self, p: float) -> float:
         """The nearest-rank quantile ``s[ceil(p n) - 1]`` (0 < p <= 1)."""
-        n = self.n
+        n = len(self)
         return self.at_rank(min(n - 1, max(0, math.ceil(p * n) - 1)))
 
     def percentile(self, pct: float) -> float:
         """``numpy.percentile(stream, pct)`` (linear interpolation between ranks)."""
-        n = self.n
+        n = len(self)
         q = pct / 100.0
         vi = n * q + (1 + q * (1 - 1 - 1)) - 1  # numpy's virtual index for "linear"
         prev = math.floor(vi)

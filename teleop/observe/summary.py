@@ -145,7 +145,7 @@ class SummaryAccumulator:
             self.err_first = float(err[0])
         self.err_last = float(err[-1])
         self.err_max = _max(self.err_max, err)
-        self.err_sq.add_all((err ** 2).tolist())
+        self.err_sq.add_all(err ** 2)
         if self.release is not None:
             r = self.release
             self.after_max = _max(self.after_max, err[t >= r - 1e-12])
