@@ -10,7 +10,7 @@ clock starts: what is timed is the robots, the controllers and the telemetry row
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from master_site.operators import make_operator
 from netem.models import Channel, direction_seed, ticks
@@ -31,6 +31,7 @@ class BareResult:
     cpu_s: float  # this thread's CPU time over the loop: less sensitive to other load
     n_ticks: int
     digest: str
+    view: JointView | None = field(default=None, repr=False)  # the joined telemetry
 
     @property
     def us_per_site_tick(self) -> float:
@@ -90,7 +91,8 @@ def run_bare(plan: Plan, n_ticks: int | None = None, *, profile: str | None = No
         el, cpu = time.perf_counter() - t0, time.thread_time() - c0
         m, s = eng["master"].buf.flush(), eng["slave"].buf.flush()
         assert m is not None and s is not None
-        return BareResult(el, cpu, N, digest(JointView.join(m, s, dt)))
+        view = JointView.join(m, s, dt)
+        return BareResult(el, cpu, N, digest(view), view)
     finally:
         for r in robots.values():
             r.close()

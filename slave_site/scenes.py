@@ -1,8 +1,11 @@
 """Environment scenes of the slave (``[environment] scene``).
 
 - ``free``: nothing to touch.
-- ``wall``: a rigid box in the slave's PyBullet world whose face lies in the plane through
-  ``position_m`` with outward normal ``normal``. PyBullet resolves the contact; the environment
+- ``wall``: a box in the slave's PyBullet world whose face lies in the plane through
+  ``position_m`` with outward normal ``normal``: rigid, or compliant with
+  ``wall_stiffness_n_per_m`` and ``wall_damping_n_s_per_m`` (PyBullet's contact stiffness and
+  damping: a rigid wall's impacts reach hundreds of N m on the planar arm, far over any declared
+  ``tau_max_nm``). PyBullet resolves the contact; the environment
   torque is *measured* from the contact points: the force on the robot
   ``F = f_n n + f_1 d_1 + f_2 d_2`` (normal from the wall to the robot) at each contact point,
   mapped by ``tau_e += J(p)^T F``.
@@ -64,8 +67,15 @@ class Wall(Scene):
         super().__init__(cfg, robot)
         self.body = self._box(collide=True, rgba=[0.8, 0.2, 0.2, 1.0])
         cid = robot.client_id
-        # rigid and lossless contact: no restitution bounce, default friction
+        # no restitution bounce, default friction; rigid unless a contact stiffness and damping
+        # are given (PyBullet then resolves the contact as a spring-damper on the penetration)
         p.changeDynamics(self.body, -1, restitution=0.0, physicsClientId=cid)
+        if cfg.wall_stiffness_n_per_m is not None:
+            p.changeDynamics(self.body, -1, contactStiffness=cfg.wall_stiffness_n_per_m,
+                             contactDamping=cfg.wall_damping_n_s_per_m, physicsClientId=cid)
+        if cfg.wall_friction is not None:
+            p.changeDynamics(self.body, -1, lateralFriction=cfg.wall_friction,
+                             physicsClientId=cid)
 
     def torque(self, t: float, q: Vec, qd: Vec) -> tuple[Vec, Vec]:
         rb = self.robot

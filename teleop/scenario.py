@@ -147,6 +147,21 @@ class EnvironmentConfig(_Model):
     normal: list[float] = [-1.0, 0.0, 0.0]
     stiffness_n_per_m: PosFloat = 2000.0  # soft scene
     damping_n_s_per_m: NonNegFloat = 20.0  # soft scene
+    # wall: a compliant contact (PyBullet's contact stiffness and damping on the wall, normal
+    # force ~ k depth + b depth rate), given together; both absent: the rigid wall, whose impacts
+    # break A.2's bound (kept: the Z-width work needs uncapped walls)
+    wall_stiffness_n_per_m: PosFloat | None = None
+    wall_damping_n_s_per_m: NonNegFloat | None = None
+    # wall: Coulomb friction coefficient (dimensionless); absent: PyBullet's default (0.5). A
+    # sliding contact's stick-slip gives torque spikes of many times the normal force's
+    wall_friction: NonNegFloat | None = None
+
+    @model_validator(mode="after")
+    def _wall_pair(self) -> EnvironmentConfig:
+        if (self.wall_stiffness_n_per_m is None) != (self.wall_damping_n_s_per_m is None):
+            raise ValueError("wall_stiffness_n_per_m and wall_damping_n_s_per_m go together "
+                             "(a compliant wall needs both; neither: a rigid one)")
+        return self
 
 
 class Scenario(_Model):
