@@ -171,3 +171,33 @@ def test_what_waits_in_the_joiner_is_bounded() -> None:
     v = j.add(synthetic.trace("slave", range(4600, 4700)))
     assert v is not None and list(v.master.tick) == list(range(4600, 4700))
     assert j.unmatched == 4900  # ticks 0-4599 dropped, 4700-4999 waiting
+
+
+class _Box:
+    def __init__(self, msgs: list[bytes]) -> None:
+        self.msgs = msgs
+
+    def drain(self) -> list[bytes]:
+        out, self.msgs = self.msgs, []
+        return out
+
+
+def test_a_backlog_of_both_sites_is_joined_in_tick_order() -> None:
+    """An observer slower than the run finds many batches of both sites queued at once: it
+    joins them in tick order, so no site's ticks wait longer than the joiner holds them (the
+    soak's 10-minute wall run lost 37 % of its telemetry before this)."""
+    from teleop.observe.collect import Collector
+    from teleop.observe.telemetry import encode_tele
+    from tests import synthetic
+
+    plan = make_plan(load_scenario(ROOT / "scenarios" / "demo.toml", {"run.duration_s": 3.0}))
+    col = Collector.__new__(Collector)  # the real poll, without a Zenoh session
+    col.run, col.token, col.plan, col.rec, col.keep_rows = "r", "t", plan, None, False
+    col.joiner, col.acc = LiveJoiner(plan.dt_s), SummaryAccumulator(plan)
+    col.joiner._max_held = 500  # the joiner's rule at a test's scale: 3000 ticks queued
+    col.finals, col.last_tick, col.net = {}, {"master": -1, "slave": -1}, {}
+    col.tele = {s: _Box([encode_tele(run="r", token="t", site=s,  # type: ignore[arg-type]
+                                     trace=synthetic.trace(s, range(a, a + 100)))
+                         for a in range(0, 3000, 100)]) for s in ("master", "slave")}
+    col.poll()
+    assert col.acc.n == 3000 and col.joiner.unmatched == 0

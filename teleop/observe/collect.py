@@ -52,6 +52,10 @@ class Collector:
         self.last_tick = {"master": -1, "slave": -1}
 
     def poll(self) -> None:
+        # both sites' batches of this poll in tick order: a backlog (an observer slower than
+        # the run) drained one site after the other would leave one site's ticks far ahead in
+        # the joiner, longer than it holds them
+        got_batches: list[SiteTrace] = []
         for box in self.tele.values():
             for raw in box.drain():
                 got = decode_tele(raw, run=self.run, token=self.token)
@@ -59,18 +63,22 @@ class Collector:
                     continue
                 site, batch, final = got
                 if batch is not None and len(batch):
-                    if self.keep_rows:
-                        self.parts[site].append(batch)
-                    self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
-                    if self.rec is not None:
-                        self.rec.log_site_batch(batch, self.plan.dt_s)
-                    joint = self.joiner.add(batch)
-                    if joint is not None:
-                        self.acc.add(joint)
-                        if self.rec is not None:
-                            self.rec.log_joint(joint, self.plan)
+                    got_batches.append(batch)
                 if final is not None:
                     self.finals[site] = final
+        got_batches.sort(key=lambda b: int(b.tick[0]))
+        for batch in got_batches:
+            site = batch.site
+            if self.keep_rows:
+                self.parts[site].append(batch)
+            self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
+            if self.rec is not None:
+                self.rec.log_site_batch(batch, self.plan.dt_s)
+            joint = self.joiner.add(batch)
+            if joint is not None:
+                self.acc.add(joint)
+                if self.rec is not None:
+                    self.rec.log_joint(joint, self.plan)
         for d, box in self.net.items():
             for raw in box.drain():
                 m = wire.decode_control(raw, run=self.run, token=self.token)
