@@ -1,7 +1,8 @@
-"""Cost of one site's control tick (``SiteEngine.tick``) in the bare single-process loop.
+"""Cost of one site's control tick (``SiteEngine.tick``) in the in-process engine.
 
 Prints the machine and its load, then per case the wall and CPU microseconds per site-tick of
-``run_bare`` (median over ``--reps`` interleaved repetitions) and the trajectory digest, which
+``run_inproc`` (``teleop.lab.inproc``: both sites, the channels' decisions and the telemetry
+batches; median over ``--reps`` interleaved repetitions) and the trajectory digest, which
 must not change when the tick is made faster. ``--against DIR`` compares with another checkout
 (e.g. ``git worktree add /tmp/base <rev>`` and its venv): old and new code cannot share one
 process, so each runs in a worker process of its own checkout, the two taking turns run by run
@@ -26,8 +27,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._bare import BareResult, run_bare  # noqa: E402
 from bench._common import ROOT, SCENARIOS, print_machine  # noqa: E402
+from teleop.lab.inproc import InprocResult, run_inproc  # noqa: E402
 from teleop.plan import Plan, make_plan  # noqa: E402
 from teleop.scenario import load_scenario  # noqa: E402
 
@@ -43,7 +44,7 @@ def profile(case: str, plan: Plan, top: int = 15) -> None:
     fd, path = tempfile.mkstemp(suffix=".prof")
     os.close(fd)
     try:
-        r = run_bare(plan, profile=path)
+        r = run_inproc(plan, profile=path)
         # per call of SiteEngine.tick: two per loop tick
         print(f"\n## cProfile {case} ({r.n_ticks} ticks, profiled: "
               f"{r.us_per_site_tick:.1f} us/site-tick), top {top} by own time")
@@ -52,12 +53,16 @@ def profile(case: str, plan: Plan, top: int = 15) -> None:
         os.unlink(path)
 
 
-# A worker runs `run_bare` in its own checkout (cwd) for each case name read from stdin and
-# answers "cpu_us wall_us digest". Only what every revision since the bench exists has.
+# A worker runs the in-process loop in its own checkout (cwd) for each case name read from stdin
+# and answers "cpu_us wall_us digest". Only what every revision since the bench exists has (before
+# the in-process engine: the bare loop, bench/_bare.py).
 _WORKER = """
 import sys
 sys.path.insert(0, ".")
-from bench._bare import run_bare
+try:
+    from teleop.lab.inproc import run_inproc as run_bare
+except ImportError:
+    from bench._bare import run_bare
 from bench._common import SCENARIOS
 from teleop.plan import make_plan
 from teleop.scenario import load_scenario
@@ -131,14 +136,14 @@ def main(argv: list[str] | None = None) -> int:
     for c in cases:
         if c not in CASES:
             ap.error(f"unknown case {c!r}")
-    print_machine("SiteEngine.tick cost, bare loop")
+    print_machine("SiteEngine.tick cost, in-process engine")
     if a.against is not None:
         return compare(cases, a.against, a.duration, a.reps)
     plans = {c: plan_of(c, a.duration) for c in cases}
-    runs: dict[str, list[BareResult]] = {c: [] for c in cases}
+    runs: dict[str, list[InprocResult]] = {c: [] for c in cases}
     for _ in range(a.reps):  # interleaved, so that a load spike hits every case alike
         for c in cases:
-            runs[c].append(run_bare(plans[c]))
+            runs[c].append(run_inproc(plans[c]))
     print(f"\n{'case':8} {'us/site-tick':>12} {'cpu us':>8} {'min':>7} {'max':>7}  digest")
     for c in cases:
         rs = runs[c]

@@ -1,90 +1,138 @@
-"""Benchmark 4: lockstep speed. Real-time factor of whole three-process runs against the bare
-single-process loop stepping the same robots with the same controller, same agents and the same
-channel decisions, measured in the same invocation (interleaved, medians).
+"""Benchmark 4: lockstep speed. The in-process engine (``teleop run --engine inproc``) against the
+three processes (``--engine processes``), whole commands, measured in the same invocation
+(interleaved, medians).
 
-    python bench/lockstep.py [--duration 10] [--reps 3] [--cases planar2_20ms,iiwa_20ms,...]
+    python bench/lockstep.py [--duration 20] [--reps 3] [--cases planar2_20ms,iiwa_20ms,...]
+                             [--engines inproc,processes]
 
-Per case it prints the bare loop (us per site-tick, RTF), the three-process run (RTF of the
-sites' loop, RTF including the ~3 s of process start-up, time each site spent blocked on the
-horizon, CPU per process per tick), the ratio of the two, and whether the digests are equal
-(they must be: same engine, same decisions).
+Per case and engine, every repetition is one ``teleop run SCENARIO --engine E --quiet
+--summary-json`` in a child process: "whole command" is its wall time from spawn to exit
+(interpreter start, imports, planning with the constants from the cache, the run, the summary);
+"run" is the summary's own ``timing.wall_time_s`` (from the plan to the summary: for the
+processes their start-up, spawning and Zenoh, included); "loop" the sites' loops alone (the
+processes' ``timing.<site>.wall_time_s``; in-process the same as "run" less robot set-up, not
+separable from the command line, so the run figure is given). Then the ratio of the two engines'
+whole-command RTFs and whether every digest is equal (it must be: same engine, same decisions).
 
-Goals (2-core machine): >= 10x (planar2) and >= 5x (iiwa) on a channel of >= 20 ms, within 3x of
-the bare loop; >= 3x for planar2 with a 1-tick minimum delay.
+Goals (2-core machine, issue 15): in-process, whole command of a 20 s run: >= 10x planar2 at
+20 ms, >= 5x iiwa, >= 3x planar2 with a 1-tick delay; the three processes' loops >= 10x
+planar2 and >= 5x iiwa at 20 ms, within 2x of the in-process engine.
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
+import json
+import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._bare import run_bare  # noqa: E402
-from bench._common import SCENARIOS, goal, median, print_machine, save_json, table  # noqa: E402
-from bench._testbed import run_testbed  # noqa: E402
+from bench._common import ROOT, SCENARIOS, goal, median, print_machine, save_json, table  # noqa: E402
 
-# name -> (scenario under bench/scenarios, goal RTF of the three-process loop)
-CASES: dict[str, tuple[str, float | None]] = {
-    "planar2_20ms": ("planar2_const20ms.toml", 10.0),
-    "iiwa_20ms": ("iiwa_const20ms.toml", 5.0),
-    "planar2_1ms": ("planar2_const1ms.toml", 3.0),
-    "planar2_walk": ("../../scenarios/demo.toml", None),
+# name -> (scenario under bench/scenarios, goal RTF in-process (whole command), goal RTF of the
+# three processes' loops)
+CASES: dict[str, tuple[str, float | None, float | None]] = {
+    "planar2_20ms": ("planar2_const20ms.toml", 10.0, 10.0),
+    "iiwa_20ms": ("iiwa_const20ms.toml", 5.0, 5.0),
+    "planar2_1ms": ("planar2_const1ms.toml", 3.0, None),
+    "planar2_walk": ("../../scenarios/demo.toml", None, None),
 }
+ENGINES = ("inproc", "processes")
+
+
+def run_command(scenario: Path, engine: str, duration_s: float) -> dict[str, Any]:
+    """One whole ``teleop run``: its wall time from spawn to exit and its summary."""
+    with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp:
+        out = Path(tmp) / "s.json"
+        cmd = [sys.executable, "-m", "teleop.cli", "run", str(scenario), "--engine", engine,
+               "--clock", "lockstep", "--duration", str(duration_s), "--quiet",
+               "--summary-json", str(out)]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                           stdin=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
+        s = json.loads(out.read_text())
+    t = s["timing"]
+    loops = [t[site].get("wall_time_s") for site in ("master", "slave")]
+    loop_s = max(x for x in loops if x is not None) if all(loops) else None
+    return {"whole_s": wall, "run_s": t["wall_time_s"], "loop_s": loop_s,
+            "digest": s["trajectory_digest"], "sim_s": s["duration_s"]}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--engines", default=",".join(ENGINES),
+                    help="comma list of inproc, processes (default both, interleaved)")
     ap.add_argument("--json", help="write the raw figures here")
     a = ap.parse_args(argv)
-    from teleop.plan import make_plan
-    from teleop.scenario import load_scenario
-
-    print_machine("lockstep speed: three processes vs the bare single-process loop")
+    engines = [e for e in a.engines.split(",") if e]
+    for e in engines:
+        if e not in ENGINES:
+            ap.error(f"unknown engine {e!r}")
+    cases = [c for c in a.cases.split(",") if c]
+    for c in cases:
+        if c not in CASES:
+            ap.error(f"unknown case {c!r}")
+    print_machine("lockstep speed: the in-process engine vs the three processes, whole commands")
     rows, raw = [], {}
-    for name in a.cases.split(","):
-        scen, target = CASES[name]
+    for name in cases:
+        scen, goal_in, goal_proc = CASES[name]
         path = (SCENARIOS / scen).resolve()
-        plan = make_plan(load_scenario(path, {"run.duration_s": a.duration,
-                                              "run.clock": "lockstep"}))
-        bare, tb = [], []
-        for _ in range(a.reps):  # interleaved: the machine's load hits both alike
-            gc.collect()  # not during the timed loop
-            bare.append(run_bare(plan))
-            tb.append(run_testbed(path, clock="lockstep", duration_s=a.duration).lighten())
-        digests_equal = all(b.digest == t.digest for b, t in zip(bare, tb, strict=True))
-        n = plan.scenario.s.run.n_ticks
-        rtf_bare = median([b.rtf for b in bare])
-        rtf_loop = median([t.rtf_loop for t in tb])
-        rtf_total = median([t.rtf_total for t in tb])
-        wait = median([max(t.finals[s].get("lockstep_wait_s") or 0 for s in t.finals)
-                       / t.loop_s for t in tb])
-        cpu = {p: median([t.cpu_loop_s.get(p, 0.0) / n * 1e6 for t in tb])
-               for p in ("master", "slave", "netem")}
-        ratio = rtf_bare / rtf_loop
-        ok = None if target is None else (rtf_loop >= target and ratio <= 3.0)
-        rows.append([name, f"{median([b.us_per_site_tick for b in bare]):.1f}",
-                     f"{rtf_bare:.2f}", f"{rtf_loop:.2f}", f"{rtf_total:.2f}",
-                     f"{ratio:.2f}", f"{wait * 100:.0f}%",
-                     f"{cpu['master']:.0f}/{cpu['slave']:.0f}/{cpu['netem']:.0f}",
-                     "yes" if digests_equal else "NO",
-                     "-" if target is None else f">= {target:g}x, <= 3x: {goal(ok)}"])
-        raw[name] = {"bare": [vars(b) for b in bare],
-                     "testbed": [{"rtf_loop": t.rtf_loop, "rtf_total": t.rtf_total,
-                                  "loop_s": t.loop_s, "startup_s": t.startup_s,
-                                  "cpu_loop_s": t.cpu_loop_s, "threads_cpu_s": t.threads_cpu_s,
-                                  "finals": t.finals, "digest": t.digest} for t in tb]}
-        print(f"  {name}: bare {[round(b.rtf, 2) for b in bare]}, "
-              f"3-proc loop {[round(t.rtf_loop, 2) for t in tb]}", file=sys.stderr)
-    print(f"\n{a.duration:g} s simulated per run, median of {a.reps} interleaved repetitions")
-    print(table(["case", "bare us/site-tick", "bare RTF", "3-proc RTF (loop)",
-                 "3-proc RTF (with start-up)", "bare/3-proc", "site blocked",
-                 "CPU us/tick m/s/netem", "digest equal", "goal"], rows))
+        runs: dict[str, list[dict[str, Any]]] = {e: [] for e in engines}
+        for i in range(a.reps):  # interleaved, the order alternating: load hits both alike
+            for e in engines if i % 2 == 0 else engines[::-1]:
+                runs[e].append(run_command(path, e, a.duration))
+        digests = {r["digest"] for rs in runs.values() for r in rs}
+        rtf: dict[str, dict[str, float | None]] = {}
+        for e, rs in runs.items():
+            sim = rs[0]["sim_s"]
+            rtf[e] = {"whole": median([sim / r["whole_s"] for r in rs]),
+                      "run": median([sim / r["run_s"] for r in rs]),
+                      "loop": median([sim / r["loop_s"] for r in rs])
+                      if all(r["loop_s"] for r in rs) else None}
+        ratio = (rtf["inproc"]["whole"] / rtf["processes"]["whole"]  # type: ignore[operator]
+                 if len(engines) == 2 else None)
+        # per interleaved pair: the in-process RTF over the processes' (a load spike hits both)
+        ratios = ([rp["whole_s"] / ri["whole_s"]
+                   for ri, rp in zip(runs["inproc"], runs["processes"], strict=True)]
+                  if len(engines) == 2 else [])
+        verdicts = []
+        if "inproc" in rtf and goal_in is not None:
+            w = rtf["inproc"]["whole"]
+            verdicts.append(f"inproc >= {goal_in:g}x: {goal(w is not None and w >= goal_in)}")
+        if "processes" in rtf and goal_proc is not None:
+            lp = rtf["processes"]["loop"]
+            ok = lp is not None and lp >= goal_proc
+            verdicts.append(f"3-proc loop >= {goal_proc:g}x: {goal(ok)}")
+        if ratio is not None and goal_proc is not None:
+            verdicts.append(f"within 2x: {goal(ratio <= 2.0)}")
+
+        def f(x: float | None) -> str:
+            return "-" if x is None else f"{x:.2f}"
+
+        rows.append([name,
+                     *(f(rtf[e][k]) if e in rtf else "-" for e in ENGINES
+                       for k in ("whole", "run", "loop") if not (e == "inproc" and k == "loop")),
+                     f(ratio), f(median(ratios)) if ratios else "-",
+                     "yes" if len(digests) == 1 else "NO", "; ".join(verdicts) or "-"])
+        raw[name] = runs
+        print(f"  {name}: " + ", ".join(
+            f"{e} whole {[round(r['sim_s'] / r['whole_s'], 2) for r in rs]}"
+            for e, rs in runs.items()), file=sys.stderr)
+    print(f"\n{a.duration:g} s simulated per run, median of {a.reps} interleaved repetitions "
+          "(real-time factors)")
+    print(table(["case", "inproc whole", "inproc run", "3-proc whole", "3-proc run",
+                 "3-proc loop", "inproc/3-proc whole", "paired", "digest equal", "goal"], rows))
     save_json(a.json, raw)
     return 0
 

@@ -19,16 +19,13 @@ import threading
 import time
 from typing import Any, Protocol
 
-from netem.models import Channel, direction_seed, ticks
+from netem.models import Channel, Decision, decide_lockstep, direction_seed
 from netem.release import ReleaseThread
 from netem.stats import DirectionStats, RecordBatch
 from teleop.net import link, samples, wire
 from teleop.net.netconfig import ChannelSpec
 from teleop.net.roles import Direction, sender
 from teleop.net.timeline import Timeline
-
-# (seq, t_send, delays, release ticks) of one admitted row
-Decision = tuple[int, float, list[float], list[int]]
 
 
 class Way(Protocol):
@@ -170,12 +167,9 @@ class LockstepOut:
         delays: list[float] = []
         for i in rows:
             seq = b.seq0 + i
-            t_send = seq * dt
-            ds = channel.decide(seq, t_send)
-            rs = [seq + ticks(x, dt) for x in ds]
-            stats.decided(rs)
-            stats.delays_s.extend(ds)
-            recs.append((seq, t_send, ds, rs))
+            rec = decide_lockstep(channel, stats, seq, dt)
+            recs.append(rec)
+            ds, rs = rec[2], rec[3]
             if ds:
                 idx.extend([i] * len(ds))
                 seqs.extend([seq] * len(ds))

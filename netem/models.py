@@ -31,12 +31,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from statistics import NormalDist
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
 from teleop.net.netconfig import ChannelSpec, load_trace
 from teleop.net.roles import DIRECTIONS, Direction
+
+if TYPE_CHECKING:
+    from netem.stats import DirectionStats
+
+# (seq, t_send, delays, release ticks) of one admitted row
+Decision = tuple[int, float, list[float], list[int]]
 
 _TICK_EPS: Final = 1e-9
 
@@ -47,6 +53,19 @@ def ticks(delay_s: float, dt_s: float) -> int:
     At least one tick: a sample sent at tick j is never used in tick j itself.
     """
     return max(1, math.ceil(delay_s / dt_s - _TICK_EPS))
+
+
+def decide_lockstep(channel: Channel, stats: DirectionStats, seq: int, dt_s: float) -> Decision:
+    """The lockstep decision on one row: its copies' delays and release ticks `seq + ticks(d)`
+    (sent at `seq * dt_s`), counted in `stats`. The one implementation: the middleman's
+    lockstep way (`netem.direction.LockstepOut`) and the in-process engine
+    (`teleop.lab.inproc`) both call it, so their decisions are the same."""
+    t_send = seq * dt_s
+    ds = channel.decide(seq, t_send)
+    rs = [seq + ticks(x, dt_s) for x in ds]
+    stats.decided(rs)
+    stats.delays_s.extend(ds)
+    return (seq, t_send, ds, rs)
 
 
 def direction_seed(run_seed: int, direction: Direction) -> int:

@@ -13,13 +13,13 @@ import pytest
 from scipy.optimize import differential_evolution
 
 from teleop.cli.main import main
+from teleop.lab.inproc import run_single
 from teleop.net.roles import Site
 from teleop.observe.summary import summarize
 from teleop.plan import make_plan
 from teleop.robot.constants import constants_for
 from teleop.scenario import load_scenario
 from teleop.site.engine import Agent
-from teleop.site.loop import run_single
 from teleop.theory.certificate import certify
 from teleop.theory.design import (
     MARGIN_CONDITIONS,

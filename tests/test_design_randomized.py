@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from teleop.cli.design import scenario_text
+from teleop.lab.inproc import run_single
 from teleop.net.roles import Site
 from teleop.observe.summary import summarize
 from teleop.plan import make_plan
 from teleop.robot.constants import constants_for
 from teleop.scenario import parse_scenario
 from teleop.site.engine import Agent
-from teleop.site.loop import run_single
 from teleop.theory.design import DesignSpec, design
 from teleop.theory.gains import Vec
 

@@ -3,23 +3,20 @@
 Every shipped scenario, every bench scenario and one scenario per controller type, 2 s in
 lockstep (the wall-clock bench scenarios pinned on the lockstep clock, the deterministic one).
 Recorded from three-process ``teleop run`` before the restructure of issue 13; the in-process
-loop replays the middleman's seeded decisions and must give the same digest, and two of them are
-checked through the three real processes as well. A change that alters trajectories on purpose
-re-pins them here in the same commit and says why.
+engine (``teleop.lab.inproc``, ``teleop run --engine inproc``) runs the middleman's own seeded
+decisions and must give the same digest, and three of them are checked through the three real
+processes as well (``tests/test_inproc.py`` compares the two engines' whole summaries). A change
+that alters trajectories on purpose re-pins them here in the same commit and says why.
 """
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 from helpers import ROOT, run_summary
 
+from teleop.lab.inproc import run_inproc
 from teleop.plan import make_plan
 from teleop.scenario import load_scenario
-
-sys.path.insert(0, str(ROOT / "bench"))
-from _bare import run_bare  # noqa: E402
 
 DURATION_S = 2.0
 PINNED = {
@@ -57,7 +54,7 @@ PINNED = {
 @pytest.mark.parametrize("scenario", sorted(PINNED))
 def test_in_process_loop_keeps_the_pinned_digest(scenario):
     ls = load_scenario(ROOT / scenario, {"run.duration_s": DURATION_S, "run.clock": "lockstep"})
-    assert run_bare(make_plan(ls)).digest == PINNED[scenario]
+    assert run_inproc(make_plan(ls)).digest == PINNED[scenario]
 
 
 @pytest.mark.slow

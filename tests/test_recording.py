@@ -26,6 +26,7 @@ from recorded import BATCH, DEMO, OVERRIDES, ROOT, demo_plan, log_run
 from rerun.chunk import RrdReader
 
 from teleop import __version__
+from teleop.lab.inproc import run_single
 from teleop.net import wire
 from teleop.net.roles import direction_in
 from teleop.observe.joiner import LiveJoiner
@@ -36,7 +37,6 @@ from teleop.recording import entities as ent
 from teleop.recording.reader import read_recording, summarize_recording
 from teleop.recording.viewer import merge_recordings
 from teleop.recording.writer import AsyncRecorder, Recorder
-from teleop.site.loop import run_single
 
 
 @pytest.fixture(scope="module")

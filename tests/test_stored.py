@@ -14,13 +14,13 @@ from recorded import DEMO, OVERRIDES, demo_plan, log_run
 
 from master_site.operators import make_operator
 from teleop.errors import ConfigError
+from teleop.lab.inproc import run_single
 from teleop.observe.telemetry import JointView
 from teleop.plan import Plan, make_plan
 from teleop.recording.stored import operator_trace_of, scenario_text_of, stored_scenario
 from teleop.recording.writer import Recorder
 from teleop.robot.arm import Robot
 from teleop.scenario import load_scenario, parse_scenario
-from teleop.site.loop import run_single
 
 
 @pytest.fixture(scope="module")

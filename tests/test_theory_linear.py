@@ -78,9 +78,9 @@ def test_drag_against_the_linear_loop(joint: int) -> None:
 def test_drag_against_the_testbed_loop() -> None:
     """The in-process testbed loop (PyBullet planar arm, demo gains, lockstep delays at their
     caps): a small constant push on the master, the slave free; torque/speed at the end."""
+    from teleop.lab.inproc import run_single
     from teleop.plan import make_plan
     from teleop.scenario import load_scenario
-    from teleop.site.loop import run_single
 
     plan = make_plan(load_scenario("scenarios/demo.toml",
                                    {"robot.q0_master": [0.3, 0.2],
@@ -93,7 +93,7 @@ def test_drag_against_the_testbed_loop() -> None:
             return tau, tau
 
     res = run_single(plan, agents={"master": Push()}, n_ticks=6000)
-    d = {s: res.delay_ticks[s] * plan.dt_s for s in ("master", "slave")}
+    d = {s: res.min_ticks[s] * plan.dt_s for s in ("master", "slave")}
     qd = res.view.master["qd"]
     v = float(np.mean(qd[-500:, 0]))
     want = drag_per_joint(plan.gains, d["master"], d["slave"])[0]

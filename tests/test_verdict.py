@@ -16,13 +16,13 @@ from recorded import demo_plan
 
 from teleop.cli.console import verdict
 from teleop.cli.run import run_exit_code
+from teleop.lab.inproc import run_single
 from teleop.lab.runner import cell_status
 from teleop.observe.summary import build_summary, summarize
 from teleop.observe.telemetry import JointView
 from teleop.observe.verdict import certificate_failed, certified_bound_broken
 from teleop.plan import Plan, make_plan
 from teleop.scenario import load_scenario
-from teleop.site.loop import run_single
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +236,7 @@ def test_the_sweep_records_a_failed_certificate_as_a_result() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# real loops (in-process: teleop.site.loop.run_single), and one three-process run (slow)
+# real loops (in-process: teleop.lab.inproc.run_single), and one three-process run (slow)
 # --------------------------------------------------------------------------------------------
 
 RUNAWAY = ROOT / "tests" / "scenarios" / "runaway_certified.toml"

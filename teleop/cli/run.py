@@ -33,6 +33,7 @@ from teleop.lifecycle import (
     wait_ready_file,
 )
 
+ENGINES = ("processes", "inproc")
 CHILD_READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.5
 
@@ -126,6 +127,10 @@ def stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
 
 
 def cmd_run(a: argparse.Namespace) -> int:
+    if getattr(a, "engine", "processes") == "inproc":
+        from teleop.cli.inproc import cmd_run_inproc
+
+        return cmd_run_inproc(a)
     from teleop.net.link import free_port, open_session
     from teleop.observe.collect import Collector
 
@@ -272,6 +277,9 @@ def register(sub: Any) -> None:
     r.add_argument("--run-id", default=None, help="run id (default: a fresh one); the token "
                    "is always fresh and never leaves this host's processes")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--engine", choices=ENGINES, default="processes",
+                   help="processes: the middleman and both sites as three processes (default); "
+                   "inproc: all of it in this process, lockstep only, the same trajectory")
     r.add_argument("--gui", action="store_true",
                    help="a PyBullet window per site (needs a display)")
     add_recording_args(r)

@@ -17,18 +17,59 @@ from teleop.observe.telemetry import JointView, SiteTrace, decode_tele
 from teleop.plan import Plan
 
 
-class Collector:
+class RunObserver:
+    """What an observer keeps of a run, however it was run: the sites' telemetry batches
+    (recorded as they come, with the joint view as both sites' ticks arrive), their final
+    reports, and the middleman's records and stats. ``Collector`` feeds it from Zenoh; the
+    in-process engine (``teleop.lab.inproc``) feeds it directly, so both record and summarize
+    through the same code."""
+
+    def __init__(self, plan: Plan, recorder: Any = None) -> None:
+        self.plan = plan
+        # the observer records (never a control loop): site batches, the joint view as both
+        # sites' ticks arrive, and the middleman's per-message records
+        self.rec = recorder
+        self.joiner = LiveJoiner(plan.dt_s)  # used only with a recorder
+        self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
+        self.finals: dict[str, dict[str, Any]] = {}
+        self.netstats: dict[str, dict[str, Any]] = {}
+        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRECTIONS}
+        self.last_tick = {"master": -1, "slave": -1}
+
+    def add_batch(self, site: str, batch: SiteTrace) -> None:
+        if not len(batch):
+            return
+        self.parts[site].append(batch)
+        self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
+        if self.rec is not None:
+            self.rec.log_site_batch(batch, self.plan.dt_s)
+            joint = self.joiner.add(batch)
+            if joint is not None:
+                self.rec.log_joint(joint, self.plan)
+
+    def add_net_records(self, direction: str, m: wire.NetRecords) -> None:
+        self.netrecs[direction].append(m)
+        if self.rec is not None:
+            self.rec.log_net_records(direction, m, self.plan.dt_s)
+
+    def view(self) -> JointView:
+        m = SiteTrace.concat(self.parts["master"])
+        s = SiteTrace.concat(self.parts["slave"])
+        return JointView.join(m, s, self.plan.dt_s)
+
+    def summary(self, *, wall_time_s: float) -> dict[str, Any]:
+        return live_summary(self.plan, self.view(), self.finals, self.netstats, wall_time_s)
+
+
+class Collector(RunObserver):
     """An observer of a run. It says hello (role ``observer-<name>``) until the middleman
     announces the start; a middleman started with ``--observers 1`` waits for it, so no
     telemetry is published before these subscriptions exist."""
 
     def __init__(self, session: Any, run_id: str, token: str, plan: Plan,
                  name: str = "launcher", recorder: Any = None) -> None:
-        self.run, self.token, self.plan = run_id, token, plan
-        # the observer records (never a control loop): site batches, the joint view as both
-        # sites' ticks arrive, and the middleman's per-message records
-        self.rec = recorder
-        self.joiner = LiveJoiner(plan.dt_s)  # used only with a recorder
+        super().__init__(plan, recorder)
+        self.run, self.token = run_id, token
         keys = link.Keys(run_id)
         self.role = f"observer-{name}"
         self.pub_hello = link.Publisher(session, keys.hello(self.role),
@@ -40,11 +81,6 @@ class Collector:
         self.tele = {s: link.Mailbox(session, keys.tele(s), maxlen=None)
                      for s in SITES}
         self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRECTIONS}
-        self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
-        self.finals: dict[str, dict[str, Any]] = {}
-        self.netstats: dict[str, dict[str, Any]] = {}
-        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRECTIONS}
-        self.last_tick = {"master": -1, "slave": -1}
 
     def poll(self) -> None:
         for box in self.tele.values():
@@ -53,14 +89,8 @@ class Collector:
                 if got is None:
                     continue
                 site, batch, final = got
-                if batch is not None and len(batch):
-                    self.parts[site].append(batch)
-                    self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
-                    if self.rec is not None:
-                        self.rec.log_site_batch(batch, self.plan.dt_s)
-                        joint = self.joiner.add(batch)
-                        if joint is not None:
-                            self.rec.log_joint(joint, self.plan)
+                if batch is not None:
+                    self.add_batch(site, batch)
                 if final is not None:
                     self.finals[site] = final
         for d, box in self.net.items():
@@ -69,9 +99,7 @@ class Collector:
                 if isinstance(m, wire.NetStats):
                     self.netstats[m.direction] = m.stats
                 elif isinstance(m, wire.NetRecords):
-                    self.netrecs[d].append(m)
-                    if self.rec is not None:
-                        self.rec.log_net_records(d, m, self.plan.dt_s)
+                    self.add_net_records(d, m)
 
     def greet(self) -> bool:
         """Say hello until the start is seen; True once the run has started."""
@@ -98,15 +126,9 @@ class Collector:
             time.sleep(0.01)
         return False
 
-    def view(self) -> JointView:
-        m = SiteTrace.concat(self.parts["master"])
-        s = SiteTrace.concat(self.parts["slave"])
-        return JointView.join(m, s, self.plan.dt_s)
-
     def summary(self, *, wall_time_s: float) -> dict[str, Any]:
         self.poll()
-        view = self.view()
-        return live_summary(self.plan, view, self.finals, self.netstats, wall_time_s)
+        return super().summary(wall_time_s=wall_time_s)
 
     def close(self) -> None:
         for box in (*self.tele.values(), *self.net.values(), self.startbox):
