@@ -163,3 +163,58 @@ def test_a_wall_clock_scenario_is_refused_inproc() -> None:
                check=False, timeout=60)
     assert p.returncode == 2 and "run.clock = 'wall' needs the three processes" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# teleop sweep: the in-process engine by default
+# --------------------------------------------------------------------------------------------
+
+def _sweep_spec(tmp: Path, body: str) -> Any:
+    from teleop.lab import spec as sp
+
+    p = tmp / "spec.toml"
+    p.write_text(f'base = "{ROOT / "scenarios" / "demo.toml"}"\n' + body)
+    return sp.load_spec(p)
+
+
+@pytest.mark.parametrize("engine", [None, "inproc", "processes"])
+def test_a_sweep_runs_its_cells_with_the_engine_asked(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch,
+                                                      engine: str | None) -> None:
+    from teleop.lab import runner
+
+    s = _sweep_spec(tmp_path, "seeds = [1, 2]\nduration_s = 0.5\n[cells.a]\n")
+    seen: list[dict[str, Any]] = []
+    monkeypatch.setattr(runner, "_run_local", lambda payloads, j, on_result: seen.extend(payloads))
+    kw = {} if engine is None else {"engine": engine}
+    runner.run_sweep(s, tmp_path / "out", quiet=True, **kw)
+    assert [p["engine"] for p in seen] == [engine or "inproc"] * 2
+
+
+def test_a_sweep_refuses_an_unknown_engine(tmp_path: Path) -> None:
+    from teleop.errors import ConfigError
+    from teleop.lab import runner
+
+    s = _sweep_spec(tmp_path, "duration_s = 0.5\n[cells.a]\n")
+    with pytest.raises(ConfigError, match="engine 'threads'"):
+        runner.run_sweep(s, tmp_path / "out", quiet=True, engine="threads")
+
+
+def test_a_sweep_cell_in_process_is_the_cell_of_the_processes_payload(tmp_path: Path) -> None:
+    """One real cell through ``run_cell`` in-process: its result carries the summary, the metrics
+    of its recording and the digest that the same scenario has through the engine directly."""
+    from teleop.lab import runner
+    from teleop.lab.cells import expand
+
+    s = _sweep_spec(tmp_path, 'duration_s = 0.4\n[set]\n"operator.release_s" = 0.2\n[cells.a]\n')
+    (cell,) = expand(s)
+    res = runner.run_cell({**runner.payload_of(cell), "engine": "inproc"})
+    assert res["status"] == "ok", res.get("stderr_tail")
+    assert res["summary"]["timing"]["master"]["wall_time_s"] is None  # it ran in-process
+    assert "metrics" in res and res["summary"]["ticks"] == 400
+    from teleop.lab.dotted import to_toml
+    from teleop.plan import make_plan
+    from teleop.scenario import parse_scenario
+
+    plan = make_plan(parse_scenario(to_toml(cell.scenario)))
+    assert run_inproc(plan).digest == res["summary"]["trajectory_digest"]

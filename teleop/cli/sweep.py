@@ -7,13 +7,15 @@ from pathlib import Path
 from typing import Any
 
 from teleop.errors import ConfigError
-from teleop.lab.cells import expand
-from teleop.lab.results import Results
-from teleop.lab.runner import run_sweep
-from teleop.lab.spec import load_spec
 
 
 def cmd_sweep(a: argparse.Namespace) -> int:
+    # imported here: every command parses this one's flags too (start-up, issue 15)
+    from teleop.lab.cells import expand
+    from teleop.lab.results import Results
+    from teleop.lab.runner import run_sweep
+    from teleop.lab.spec import load_spec
+
     spec = load_spec(a.spec)
     out = Path(a.out) if a.out else Path("results") / spec.name
     if a.list:
@@ -25,7 +27,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     if a.jobs < 1:
         raise ConfigError("--jobs: must be >= 1")
     rows = run_sweep(spec, out, jobs=a.jobs, scheduler=a.scheduler, force=a.force,
-                     quiet=a.quiet)
+                     quiet=a.quiet, engine=a.engine)
     # a refused cell (uncertified, not allowed) or an incomplete one is a result, not a failure
     bad = [r for r in rows if r.get("status") not in ("ok", "incomplete", "refused")]
     if not a.quiet:
@@ -42,6 +44,9 @@ def register(sub: Any) -> None:
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="cells in parallel here")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the cells on a Dask cluster (tcp://HOST:PORT)")
+    p.add_argument("--engine", choices=("inproc", "processes"), default="inproc",
+                   help="inproc: each cell in one process (default; the same trajectory and "
+                   "summary); processes: each cell as the three processes")
     p.add_argument("--force", action="store_true", help="re-run cells already done")
     p.add_argument("--list", action="store_true", help="list the cells and their status")
     p.add_argument("--quiet", action="store_true")

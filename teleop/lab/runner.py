@@ -1,5 +1,7 @@
-"""Running a sweep: each cell is ``teleop run CELL.toml`` in a scratch folder, here (one at a
-time, or ``jobs`` in parallel) or on a Dask cluster.
+"""Running a sweep: each cell is ``teleop run CELL.toml --engine E`` in a scratch folder, here
+(one at a time, or ``jobs`` in parallel) or on a Dask cluster. The engine is the in-process one
+by default (the same trajectory and summary as the three processes, faster); ``processes``
+runs each cell as the three processes.
 
 A cell travels as a payload of plain data (its scenario and the content of every file it
 names), so a cluster worker needs no shared file system; its result comes back as plain data
@@ -88,8 +90,10 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
         if payload.get("claim") is not None:
             claim = _place_files(payload["claim"], payload["files"], work)
             (work / "claim.toml").write_text(to_toml(claim))
+        # a payload without an engine is one from before the in-process engine: processes
         cmd = [sys.executable, "-m", "teleop.cli", "run", "scenario.toml", "--quiet",
-               "--summary-json", "summary.json", "--save", "run.rrd"]
+               "--summary-json", "summary.json", "--save", "run.rrd",
+               "--engine", str(payload.get("engine") or "processes")]
         if payload.get("allow_uncertified"):
             cmd.append("--allow-uncertified")
         try:
@@ -233,10 +237,17 @@ def _run_dask(payloads: list[dict[str, Any]], scheduler: str,
                 f.release()
 
 
+ENGINES = ("inproc", "processes")
+
+
 def run_sweep(spec: SweepSpec, out: str | Path, *, jobs: int = 1, scheduler: str | None = None,
               force: bool = False, quiet: bool = False,
-              only: Callable[[Cell], bool] | None = None) -> list[dict[str, Any]]:
-    """Run every cell not yet done; return the table's rows (one per cell)."""
+              only: Callable[[Cell], bool] | None = None,
+              engine: str = "inproc") -> list[dict[str, Any]]:
+    """Run every cell not yet done with ``engine`` (``inproc`` or ``processes``); return the
+    table's rows (one per cell)."""
+    if engine not in ENGINES:
+        raise ConfigError(f"engine {engine!r}: expected one of {', '.join(ENGINES)}")
     cells = expand(spec)
     res = Results(out)
     res.write_index(spec, cells)
@@ -254,7 +265,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, jobs: int = 1, scheduler: str
         rep.cell(cell, r)
 
     try:
-        payloads = [payload_of(c) for c in todo]
+        payloads = [{**payload_of(c), "engine": engine} for c in todo]
         if scheduler or jobs > 1:
             # cells share the host's cores: a lockstep site that polls while it waits would take
             # CPU from the other cells' processes (measured: two concurrent runs at 2.4-2.9x real
