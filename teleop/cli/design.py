@@ -18,18 +18,16 @@ import math
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from teleop.errors import ConfigError, TeleopError
-from teleop.theory.design import (
-    PARAM_NAMES,
-    Design,
-    DesignSpec,
-    design,
-    min_rate_for,
-)
+
+if TYPE_CHECKING:
+    from teleop.theory.design import Design, DesignSpec
+# teleop.theory.design (scipy.optimize: ~0.3-1.3 s) is imported where it is used: every other
+# command parses this one's flags too (issue 15, start-up)
 
 #: the scenario loader's limit on control_rate_hz
 RATE_MAX_HZ = 20000.0
@@ -139,6 +137,8 @@ def _robot_facts(urdf: str, need_gravity: bool) -> tuple[int, float, float, str,
 
 
 def scenario_text(d: Design, urdf: str, *, note: str = "") -> str:
+    from teleop.theory.design import PARAM_NAMES
+
     """The designed scenario (gains in full precision; K0 left to its default minimum)."""
     s = d.spec
     lines = [
@@ -176,6 +176,7 @@ def cmd_design(a: argparse.Namespace) -> int:
     from teleop.plan import make_plan
     from teleop.robot.constants import constants_for
     from teleop.scenario import parse_scenario
+    from teleop.theory.design import DesignSpec, min_rate_for
 
     _check_args(a)
     t0 = time.perf_counter()
@@ -275,6 +276,8 @@ def cmd_design(a: argparse.Namespace) -> int:
 
 
 def _design_with_speed(spec: DesignSpec, seed: int) -> tuple[Design, str | None]:
+    from teleop.theory.design import design
+
     """The design with speed_ok as a constraint, jointly with the others, where it can be met;
     else the design without it and a note that the sampled verdict is conditional."""
     d = design(replace(spec, require_speed_ok=True), seed=seed, explain=False)
@@ -300,6 +303,8 @@ def _rate_text(r: float | None) -> str:
 def _print_design(o: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
+
+    from teleop.theory.design import PARAM_NAMES
 
     con = Console()
     t = Table(title="designed gains (symmetric: both sites, every joint)")

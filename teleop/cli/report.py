@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from teleop.lab.report import make_report
-
 
 def cmd_report(a: argparse.Namespace) -> int:
+    from teleop.lab.report import make_report  # matplotlib: only for this command
+
     print(make_report(a.results, a.out))
     return 0
 
