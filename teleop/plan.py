@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teleop import rlin_cache
 from teleop.errors import ConfigError
 from teleop.net.roles import SITES, Site
 from teleop.robot.arm import Robot
@@ -87,4 +88,6 @@ def make_plan(ls: LoadedScenario, *, constants: dict[Site, RobotConstants] | Non
         tau_e_max=sc.environment.tau_max_nm, q0=q0, dt_s=sc.run.dt_s, qdot_max=vbar, M0=M0,
         physics_substeps=sc.run.physics_substeps, start_error_max=R,
     )
-    return Plan(ls, info, constants, gains, q0, dbar, vbar, inputs, certify(gains, inputs))
+    cert = certify(gains, inputs)
+    rlin_cache.prime(cert)  # r_lin from the cache when a run of these gains has computed it
+    return Plan(ls, info, constants, gains, q0, dbar, vbar, inputs, cert)

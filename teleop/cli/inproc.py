@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from teleop import rlin_cache
 from teleop.errors import ConfigError
 from teleop.lifecycle import EXIT_INT, EXIT_PEER
 
@@ -80,6 +81,7 @@ def _run(a: argparse.Namespace, plan: Any, run_id: str) -> int:
             print("teleop: terminated; stopping the run", file=sys.stderr)
             return EXIT_INT
         summary = res.summary(wall_time_s=time.monotonic() - t_start)
+        rlin_cache.store(plan.cert)
     except KeyboardInterrupt:
         print("teleop: interrupted; stopping the run", file=sys.stderr)
         return EXIT_INT

@@ -184,6 +184,9 @@ def cmd_run(a: argparse.Namespace) -> int:
                 col.close()
         wall = time.monotonic() - t_start
         summary = col.summary(wall_time_s=wall)
+        from teleop import rlin_cache
+
+        rlin_cache.store(plan.cert)  # the next run of these gains reads r_lin from the cache
     except KeyboardInterrupt:
         print("teleop: interrupted; stopping the processes", file=sys.stderr)
         return EXIT_INT
