@@ -1,0 +1,126 @@
+"""Start-up of ``teleop run``: how long a whole command takes when it has (almost) nothing to run,
+per engine, and what each process spends importing, measured in the same invocation
+(interleaved, medians).
+
+    python bench/startup.py [--reps 5] [--scenario scenarios/demo.toml] [--ticks 10]
+
+1. Whole command: ``teleop run SCENARIO --duration <ticks> --quiet`` from spawn to exit, with
+   ``--engine processes`` (the launcher, the middleman and both sites: spawning, imports,
+   planning with the constants from the cache, Zenoh, the summary) and ``--engine inproc``; the
+   run itself is a few ticks, so this is start-up and tear-down. The cache (constants, r_lin) is
+   warmed by one run first.
+2. Imports: ``python -c "import M"`` for each process's entry module against ``python -c pass``
+   (the interpreter alone), and the three largest imports of each (``-X importtime``).
+
+Goal (issue 15): the whole ``teleop run`` start-up under 1 s on this machine. The machine is
+shared: single figures are noisy, the interleaved medians are what to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench._common import ROOT, goal, median, print_machine, save_json, table  # noqa: E402
+
+ENTRIES = {
+    "launcher (teleop.cli.main)": "teleop.cli.main",
+    "master (master_site.__main__)": "master_site.__main__",
+    "slave (slave_site.__main__)": "slave_site.__main__",
+    "middleman (netem.__main__)": "netem.__main__",
+    "in-process engine (teleop.lab.inproc)": "teleop.lab.inproc",
+}
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def whole(scenario: str, engine: str, ticks: int) -> tuple[float, float]:
+    """Wall and CPU seconds of one whole command (CPU: every process of it, grandchildren
+    included once waited for: less sensitive than wall time to what else the host runs)."""
+    cmd = [sys.executable, "-m", "teleop.cli", "run", scenario, "--engine", engine, "--quiet",
+           "--clock", "lockstep", "--duration", f"{ticks / 1000:g}"]
+    c0, t0 = _children_cpu(), time.perf_counter()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                       stdin=subprocess.DEVNULL)
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
+    return wall, cpu
+
+
+def import_time(module: str | None) -> float:
+    code = "pass" if module is None else f"import {module}"
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True,
+                   timeout=120)
+    return time.perf_counter() - t0
+
+
+def top_imports(module: str, n: int = 3) -> str:
+    """The n largest top-level imports (cumulative) under ``module``, from -X importtime."""
+    p = subprocess.run([sys.executable, "-X", "importtime", "-c", f"import {module}"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120, check=True)
+    rows = []
+    for line in p.stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line:
+            continue
+        _, cum, name = line.split("|")
+        if not cum.strip().isdigit():
+            continue
+        depth = (len(name) - len(name.lstrip())) // 2
+        if depth <= 1:
+            rows.append((int(cum), name.strip()))
+    rows.sort(reverse=True)
+    return ", ".join(f"{nm} {us / 1e3:.0f}" for us, nm in rows[1:n + 1] if nm != module)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--scenario", default="scenarios/demo.toml")
+    ap.add_argument("--ticks", type=int, default=10, help="ticks of the run (at 1 kHz)")
+    ap.add_argument("--json", help="write the raw figures here")
+    a = ap.parse_args(argv)
+    print_machine("start-up of teleop run, per engine; imports per process")
+    whole(a.scenario, "inproc", a.ticks)  # warm the caches (constants, r_lin) and the page cache
+    runs: dict[str, list[tuple[float, float]]] = {"processes": [], "inproc": []}
+    imports: dict[str, list[float]] = {k: [] for k in ["python -c pass", *ENTRIES]}
+    for i in range(a.reps):  # interleaved, the order alternating
+        for e in ("processes", "inproc") if i % 2 == 0 else ("inproc", "processes"):
+            runs[e].append(whole(a.scenario, e, a.ticks))
+        imports["python -c pass"].append(import_time(None))
+        for k, m in ENTRIES.items():
+            imports[k].append(import_time(m))
+    base = median(imports["python -c pass"])
+    rows = []
+    for e, v in runs.items():
+        w = [x[0] for x in v]
+        rows.append([e, f"{median(w):.2f}", f"{min(w):.2f}-{max(w):.2f}",
+                     f"{median([x[1] for x in v]):.2f}", goal(median(w) < 1.0)])
+    paired = median([p[0] / q[0] for p, q in zip(runs["processes"], runs["inproc"],
+                                                 strict=True)])
+    print(f"\n1. whole `teleop run` of {a.ticks} ticks ({a.scenario}), s, median of {a.reps} "
+          f"interleaved; processes / inproc paired: {paired:.2f}")
+    print(table(["engine", "wall s", "range", "CPU s (all processes)", "wall < 1 s"], rows))
+    irows = [["python -c pass", f"{base:.3f}", "-", "-"]]
+    for k, m in ENTRIES.items():
+        v = median(imports[k])
+        irows.append([k, f"{v:.3f}", f"{v - base:.3f}", top_imports(m)])
+    print(f"\n2. imports, s (median of {a.reps}); the largest top-level imports in ms "
+          "(-X importtime, one run)")
+    print(table(["entry", "python -c 'import M'", "minus the interpreter", "largest"], irows))
+    save_json(a.json, {"whole": runs, "imports": imports})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
