@@ -130,3 +130,16 @@ def test_planning_a_run_does_not_load_scipy_optimize():
             "print(' '.join(sorted(m for m in sys.modules if m.startswith('scipy.optimize'))))\n")
     loaded = loaded_by(code)
     assert loaded == "", f"planning loads {loaded}"
+
+
+def test_the_command_line_parser_loads_no_design_lab_or_plotting():
+    """Start-up (issue 15): every `teleop` command builds the whole parser; what only one
+    command needs (the design's scipy.optimize, the lab, matplotlib) is imported by that command,
+    so `teleop run` does not pay for them."""
+    code = ("import sys\n"
+            "from teleop.cli.main import build_parser\n"
+            "build_parser()\n"
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith(('scipy.optimize', "
+            "'teleop.lab', 'teleop.theory.design', 'matplotlib')))))\n")
+    loaded = loaded_by(code)
+    assert loaded == "", f"the parser loads {loaded}"

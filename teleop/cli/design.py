@@ -276,10 +276,10 @@ def cmd_design(a: argparse.Namespace) -> int:
 
 
 def _design_with_speed(spec: DesignSpec, seed: int) -> tuple[Design, str | None]:
-    from teleop.theory.design import design
-
     """The design with speed_ok as a constraint, jointly with the others, where it can be met;
     else the design without it and a note that the sampled verdict is conditional."""
+    from teleop.theory.design import design
+
     d = design(replace(spec, require_speed_ok=True), seed=seed, explain=False)
     if d.feasible:
         return d, None
