@@ -18,23 +18,72 @@ from teleop.observe.verdict import divergence_of
 from teleop.plan import Plan
 
 
-class Collector:
+class RunObserver:
+    """What an observer keeps of a run, however it was run: the sites' telemetry batches
+    (recorded as they come, with the joint view as both sites' ticks arrive), their final
+    reports, and the middleman's records and stats. ``Collector`` feeds it from Zenoh; the
+    in-process engine (``teleop.lab.inproc``) feeds it directly, so both record and summarize
+    through the same code."""
+
+    def __init__(self, plan: Plan, recorder: Any = None, keep_rows: bool = False) -> None:
+        self.plan = plan
+        # the observer records (never a control loop): site batches, the joint view as both
+        # sites' ticks arrive, and the middleman's per-message records
+        self.rec = recorder
+        # the summary is kept running as both sites' ticks arrive: the rows go to the
+        # recording (if any) and are not kept, so memory does not grow with the run (issue 14);
+        # `keep_rows` keeps them too, for a benchmark or a test that wants the raw telemetry
+        self.joiner = LiveJoiner(plan.dt_s)
+        self.acc = SummaryAccumulator(plan)
+        self.keep_rows = keep_rows
+        self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
+        self.finals: dict[str, dict[str, Any]] = {}
+        self.netstats: dict[str, dict[str, Any]] = {}
+        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRECTIONS}
+        self.last_tick = {"master": -1, "slave": -1}
+
+    def add_batch(self, site: str, batch: SiteTrace) -> None:
+        if not len(batch):
+            return
+        if self.keep_rows:
+            self.parts[site].append(batch)
+        self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
+        if self.rec is not None:
+            self.rec.log_site_batch(batch, self.plan.dt_s)
+        joint = self.joiner.add(batch)
+        if joint is not None:
+            self.acc.add(joint)
+            if self.rec is not None:
+                self.rec.log_joint(joint, self.plan)
+
+    def add_net_records(self, direction: str, m: wire.NetRecords) -> None:
+        if self.keep_rows:
+            self.netrecs[direction].append(m)
+        if self.rec is not None:
+            self.rec.log_net_records(direction, m, self.plan.dt_s)
+
+    def view(self) -> JointView:
+        """Every row received (only with ``keep_rows``)."""
+        if not self.keep_rows:
+            raise ValueError("the observer keeps no rows (keep_rows=False)")
+        m = SiteTrace.concat(self.parts["master"])
+        s = SiteTrace.concat(self.parts["slave"])
+        return JointView.join(m, s, self.plan.dt_s)
+
+    def summary(self, *, wall_time_s: float) -> dict[str, Any]:
+        self.acc.missing_ticks = self.joiner.unmatched  # the ticks only one site has
+        return live_summary(self.plan, self.acc, self.finals, self.netstats, wall_time_s)
+
+
+class Collector(RunObserver):
     """An observer of a run. It says hello (role ``observer-<name>``) until the middleman
     announces the start; a middleman started with ``--observers 1`` waits for it, so no
     telemetry is published before these subscriptions exist."""
 
     def __init__(self, session: Any, run_id: str, token: str, plan: Plan,
                  name: str = "launcher", recorder: Any = None, keep_rows: bool = False) -> None:
-        self.run, self.token, self.plan = run_id, token, plan
-        # the observer records (never a control loop): site batches, the joint view as both
-        # sites' ticks arrive, and the middleman's per-message records
-        self.rec = recorder
-        # the summary is kept running as both sites' ticks arrive: the rows go to the
-        # recording (if any) and are not kept, so memory does not grow with the run (issue 14);
-        # `keep_rows` keeps them too, for a benchmark that wants the raw telemetry
-        self.joiner = LiveJoiner(plan.dt_s)
-        self.acc = SummaryAccumulator(plan)
-        self.keep_rows = keep_rows
+        super().__init__(plan, recorder, keep_rows)
+        self.run, self.token = run_id, token
         keys = link.Keys(run_id)
         self.role = f"observer-{name}"
         self.pub_hello = link.Publisher(session, keys.hello(self.role),
@@ -46,11 +95,6 @@ class Collector:
         self.tele = {s: link.Mailbox(session, keys.tele(s), maxlen=None)
                      for s in SITES}
         self.net = {d: link.Mailbox(session, keys.net(d), maxlen=None) for d in DIRECTIONS}
-        self.parts: dict[str, list[SiteTrace]] = {"master": [], "slave": []}
-        self.finals: dict[str, dict[str, Any]] = {}
-        self.netstats: dict[str, dict[str, Any]] = {}
-        self.netrecs: dict[str, list[wire.NetRecords]] = {d: [] for d in DIRECTIONS}
-        self.last_tick = {"master": -1, "slave": -1}
 
     def poll(self) -> None:
         # both sites' batches of this poll in tick order: a backlog (an observer slower than
@@ -69,27 +113,14 @@ class Collector:
                     self.finals[site] = final
         got_batches.sort(key=lambda b: int(b.tick[0]))
         for batch in got_batches:
-            site = batch.site
-            if self.keep_rows:
-                self.parts[site].append(batch)
-            self.last_tick[site] = max(self.last_tick[site], int(batch.tick[-1]))
-            if self.rec is not None:
-                self.rec.log_site_batch(batch, self.plan.dt_s)
-            joint = self.joiner.add(batch)
-            if joint is not None:
-                self.acc.add(joint)
-                if self.rec is not None:
-                    self.rec.log_joint(joint, self.plan)
+            self.add_batch(batch.site, batch)
         for d, box in self.net.items():
             for raw in box.drain():
                 m = wire.decode_control(raw, run=self.run, token=self.token)
                 if isinstance(m, wire.NetStats):
                     self.netstats[m.direction] = m.stats
                 elif isinstance(m, wire.NetRecords):
-                    if self.keep_rows:
-                        self.netrecs[d].append(m)
-                    if self.rec is not None:
-                        self.rec.log_net_records(d, m, self.plan.dt_s)
+                    self.add_net_records(d, m)
 
     def greet(self) -> bool:
         """Say hello until the start is seen; True once the run has started."""
@@ -116,18 +147,9 @@ class Collector:
             time.sleep(0.01)
         return False
 
-    def view(self) -> JointView:
-        """Every row received (only with ``keep_rows``)."""
-        if not self.keep_rows:
-            raise ValueError("the collector keeps no rows (keep_rows=False)")
-        m = SiteTrace.concat(self.parts["master"])
-        s = SiteTrace.concat(self.parts["slave"])
-        return JointView.join(m, s, self.plan.dt_s)
-
     def summary(self, *, wall_time_s: float) -> dict[str, Any]:
         self.poll()
-        self.acc.missing_ticks = self.joiner.unmatched  # the ticks only one site has
-        return live_summary(self.plan, self.acc, self.finals, self.netstats, wall_time_s)
+        return super().summary(wall_time_s=wall_time_s)
 
     def close(self) -> None:
         # the Zenoh side only: the summary is made after (its spool files are unlinked
