@@ -5,25 +5,21 @@ its impacts are counted and reported as a broken premise, never capped."""
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 
 from teleop.errors import ConfigError
+from teleop.lab.inproc import run_inproc
 from teleop.observe.summary import summarize
 from teleop.plan import make_plan
 from teleop.scenario import load_scenario
-from tests.helpers import ROOT, SCENARIOS, teleop
-
-sys.path.insert(0, str(ROOT / "bench"))
-from _bare import run_bare  # noqa: E402
+from tests.helpers import SCENARIOS, teleop
 
 RIGID = {"environment.wall_stiffness_n_per_m": None, "environment.wall_damping_n_s_per_m": None}
 
 
 def _summary(name: str, over: dict[str, object] | None = None) -> dict[str, object]:
     plan = make_plan(load_scenario(SCENARIOS / name, over))
-    res = run_bare(plan)
+    res = run_inproc(plan)
     assert res.view is not None
     return summarize(res.view, plan)
 

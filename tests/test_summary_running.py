@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from teleop.lab.inproc import run_single
 from teleop.observe.joiner import LiveJoiner
 from teleop.observe.running import RESOLUTION
 from teleop.observe.summary import (
@@ -25,7 +26,6 @@ from teleop.observe.summary import (
 from teleop.observe.telemetry import JointView
 from teleop.plan import Plan, make_plan
 from teleop.scenario import load_scenario
-from teleop.site.loop import run_single
 from tests.helpers import ROOT
 
 

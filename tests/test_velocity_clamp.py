@@ -15,11 +15,11 @@ import pybullet as p
 import pytest
 from helpers import teleop
 
+from teleop.lab.inproc import run_single
 from teleop.plan import make_plan
 from teleop.robot.arm import MAX_JOINT_VELOCITY_RAD_S, Robot
 from teleop.scenario import load_scenario
 from teleop.site.engine import NoAgent, SiteEngine
-from teleop.site.loop import run_single
 
 
 def _speed_after_one_step(rb: Robot) -> np.ndarray:
