@@ -1,4 +1,4 @@
-"""Robot constants of a URDF (lambda_1, lambda_2, c), computed once and cached on disk.
+"""Robot constants of a URDF (lambda_1, lambda_2, c, c_A, c_M), computed once and cached on disk.
 
 The cache is one JSON file per (URDF content, parameters, method version) under
 `$TELEOP_CACHE_DIR/constants/`, default `~/.cache/teleop/constants/`. The key hashes the URDF
@@ -21,7 +21,8 @@ from teleop.robot.arm import Robot, resolve_urdf
 from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_constants
 
 # Bump when the estimation method changes, so stale cached numbers are not reused.
-METHOD_VERSION = 1
+# 2: c_A and c_M (the inertia schedule's constants) added; lambda_1, lambda_2, c unchanged.
+METHOD_VERSION = 2
 CACHE_ENV = "TELEOP_CACHE_DIR"
 
 

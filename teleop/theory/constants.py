@@ -1,10 +1,16 @@
-"""Robot constants of the certificate (THEORY.md, "Plant"): lambda_1, lambda_2 and c.
+"""Robot constants of the certificate (THEORY.md, "Plant"): lambda_1, lambda_2, c, c_A, c_M.
 
 - `lambda1`, `lambda2`: min / max eigenvalue of `M(q)` over the joint box (P.1).
 - `c`: a bound with `||C(q, x) y|| <= c ||x|| ||y||` (P.3), where `C(q, x)_kj = sum_l Gamma_kjl x_l`
   is the Christoffel matrix (the one with `M' - 2C` skew, P.2), so
   `c = sup_q sup_{||x||=1} ||C(q, x)||_2 = sup_q max_{|x|=|y|=|z|=1} sum_kjl Gamma_kjl z_k y_j x_l`:
   the spectral norm of the 3-tensor `Gamma(q)` as a trilinear form.
+- `c_A`, `c_M` (the inertia-scheduled certificate, docs/theory.md section 8): bounds of the
+  Christoffel term in the M-weighted norms, `||C(q, x) y||_{M^-1} <= c_A ||x|| ||y||` and
+  `||C(q, x) y||_{M^-1} <= c_M ||x|| ||y||_M`, i.e. the same trilinear norm of
+  `M^-1/2 Gamma` (z slot transformed; units sqrt(kg m^2)) and of `M^-1/2 Gamma M^-1/2` (z and y
+  slots; dimensionless, per radian). The schedule and its certificate use `c_A`; `c_M` is
+  reported as the dimensionless diagnostic (`c_A <= sqrt(lambda_2) c_M`).
 
 Method (pure numpy + scipy; no simulator here, `M` comes in as a callable):
 1. Sample `q` uniformly in the joint box (`np.random.default_rng(seed)`; joints without a finite
@@ -17,10 +23,12 @@ Method (pure numpy + scipy; no simulator here, `M` comes in as a callable):
    over samples. The value kept is the exact `||C(q, x)||_2` (an SVD) at the final `x`, so it
    is always attained.
 3. Local refinement: from the `refine` worst samples for each of lambda_1 (min), lambda_2 (max)
-   and c (max), L-BFGS-B within the joint box (for c jointly over `q` and `x`).
+   and c (max), L-BFGS-B within the joint box (for c jointly over `q` and `x`); for c_A and
+   c_M, Nelder-Mead jointly over `q` (clipped to the box) and `x` from their `refine` worst
+   samples (the value is an exact SVD norm at the point reached, so it is attained).
 Every number is attained at some `q` in the box, so the raw values are inner estimates of the true
 extremes: `lambda1 = raw_lambda1 / (1 + margin)`, `lambda2 = raw_lambda2 (1 + margin)`,
-`c = raw_c (1 + margin)` are what the certificate uses.
+`c = raw_c (1 + margin)` (and `c_A`, `c_M` likewise) are what the certificate uses.
 
 For serial arms `M` does not depend on `q_1`; the sampler still varies it (it costs nothing
 and needs no assumption about the chain).
@@ -62,6 +70,11 @@ class RobotConstants:
     raw_lambda1: float
     raw_lambda2: float
     raw_c: float
+    # the inertia schedule's constants (module doc); nan where not estimated
+    c_A: float = math.nan
+    c_M: float = math.nan
+    raw_c_A: float = math.nan
+    raw_c_M: float = math.nan
 
     def to_dict(self) -> dict[str, float | int]:
         return dict(asdict(self))
@@ -78,6 +91,10 @@ class RobotConstants:
             raw_lambda1=float(d["raw_lambda1"]),
             raw_lambda2=float(d["raw_lambda2"]),
             raw_c=float(d["raw_c"]),
+            c_A=float(d.get("c_A", math.nan)),
+            c_M=float(d.get("c_M", math.nan)),
+            raw_c_A=float(d.get("raw_c_A", math.nan)),
+            raw_c_M=float(d.get("raw_c_M", math.nan)),
         )
 
     @classmethod
@@ -90,8 +107,10 @@ class RobotConstants:
         n_samples: int,
         seed: int,
         margin: float,
+        raw_c_A: float = math.nan,
+        raw_c_M: float = math.nan,
     ) -> RobotConstants:
-        """Apply the margin: lambda_1 shrinks, lambda_2 and c grow (all outward)."""
+        """Apply the margin: lambda_1 shrinks, lambda_2, c, c_A and c_M grow (all outward)."""
         return cls(
             lambda1=raw_lambda1 / (1.0 + margin),
             lambda2=raw_lambda2 * (1.0 + margin),
@@ -102,7 +121,38 @@ class RobotConstants:
             raw_lambda1=raw_lambda1,
             raw_lambda2=raw_lambda2,
             raw_c=raw_c,
+            c_A=raw_c_A * (1.0 + margin),
+            c_M=raw_c_M * (1.0 + margin),
+            raw_c_A=raw_c_A,
+            raw_c_M=raw_c_M,
         )
+
+
+def inv_sqrt(M: FloatArray) -> FloatArray:
+    """`M^-1/2` of a symmetric positive definite matrix (or a stack of them), by `eigh`."""
+    w, V = np.linalg.eigh(M)
+    return np.asarray((V / np.sqrt(w)[..., None, :]) @ np.swapaxes(V, -1, -2), np.float64)
+
+
+def weighted_christoffel(Gamma: FloatArray, M: FloatArray, *, both: bool) -> FloatArray:
+    """`Gt_ajl = sum_k (M^-1/2)_ak Gamma_kjl` (``both=False``: the tensor of c_A), and with
+    ``both=True`` also the y slot: `sum_kj (M^-1/2)_ak Gamma_kjl (M^-1/2)_jb` (c_M). Stacks
+    (..., n, n, n) with (..., n, n)."""
+    R = inv_sqrt(M)
+    G = np.einsum("...ak,...kjl->...ajl", R, Gamma)
+    if both:
+        G = np.einsum("...ajl,...jb->...abl", G, R)
+    return np.asarray(G, np.float64)
+
+
+def weighted_c_at(mass_matrix: MassMatrixFn, q: FloatArray, x: FloatArray, *,
+                  both: bool) -> float:
+    """`||M^-1/2 C(q, x/|x|) [M^-1/2]||_2` at one point: the value c_A (c_M) maximises."""
+    nx = float(np.linalg.norm(x))
+    if nx < 1e-12:
+        return 0.0
+    G = weighted_christoffel(christoffel_tensor(mass_matrix, q), mass_matrix(q), both=both)
+    return float(np.linalg.norm(christoffel_matrix(G, x / nx), 2))
 
 
 def mass_matrix_derivatives(
@@ -265,11 +315,19 @@ def estimate_constants(
     eig_min = np.empty(n_samples)
     eig_max = np.empty(n_samples)
     dM = np.empty((n_samples, n, n, n))
+    Ms = np.empty((n_samples, n, n))
     for i in range(n_samples):
-        ev = np.linalg.eigvalsh(mass_matrix(Q[i]))
+        Ms[i] = mass_matrix(Q[i])
+        ev = np.linalg.eigvalsh(Ms[i])
         eig_min[i], eig_max[i] = ev[0], ev[-1]
         dM[i] = mass_matrix_derivatives(mass_matrix, Q[i])
-    c_val, c_x = trilinear_norm(christoffel_from_derivatives(dM), rng)
+    Gam = christoffel_from_derivatives(dM)
+    c_val, c_x = trilinear_norm(Gam, rng)
+    # c_A, c_M: the same sampling and power method on the M-weighted tensors (module doc),
+    # with a generator of their own so that c's numbers stay those of METHOD_VERSION 1
+    rng_w = np.random.default_rng([seed, 1])
+    cA_val, cA_x = trilinear_norm(weighted_christoffel(Gam, Ms, both=False), rng_w)
+    cM_val, cM_x = trilinear_norm(weighted_christoffel(Gam, Ms, both=True), rng_w)
 
     raw_l1 = float(eig_min.min())
     raw_l2 = float(eig_max.max())
@@ -306,6 +364,20 @@ def estimate_constants(
         )
         raw_c = max(raw_c, -neg_c(np.asarray(r.x))[0])
 
+    raw_w: dict[bool, float] = {}
+    for both, val, xs in ((False, cA_val, cA_x), (True, cM_val, cM_x)):
+        best = float(val.max())
+
+        def neg_w(v: FloatArray, both: bool = both) -> float:
+            return -weighted_c_at(mass_matrix, np.clip(v[:n], lo, hi), v[n:], both=both)
+
+        for i in _worst(val, refine, largest=True):
+            r = minimize(neg_w, np.concatenate([Q[i], xs[i]]), method="Nelder-Mead",
+                         options={"maxfev": 60 * n, "xatol": 1e-6, "fatol": 1e-9})
+            best = max(best, -neg_w(np.asarray(r.x)))
+        raw_w[both] = best
+
     return RobotConstants.from_raw(
-        raw_l1, raw_l2, raw_c, n_samples=n_samples, seed=seed, margin=margin
+        raw_l1, raw_l2, raw_c, n_samples=n_samples, seed=seed, margin=margin,
+        raw_c_A=raw_w[False], raw_c_M=raw_w[True],
     )
