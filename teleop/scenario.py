@@ -103,6 +103,12 @@ class ControllerConfig(_Model):
     omega: PosFloat | PerSiteScalar = 1.0
     psi: PosFloat = 0.2
     K0: Diag | PerSite | None = None
+    # "inertia": K_i = omega_i I + (sigma + psi/2 + sigma eta c_A ||q'||^2) M_i(q),
+    # D_i(q) = D I + D_M M_i(q) (docs/theory.md, section 8); didi only, K0 then not allowed
+    gain_schedule: Literal["none", "inertia"] = "none"
+    D_M: NonNegFloat | PerSiteScalar | None = None  # 1/s; inertia only (default 0)
+    mu_M: PosFloat | PerSiteScalar | None = None  # inertia only (default: mu)
+    eta: PosFloat | PerSiteScalar | None = None  # inertia only (default 1)
     kappa: PosFloat = 0.2  # didi-direct
     K_v: Diag | PerSite = 2.0  # pd+d
     K_p: Diag | PerSite = 4.0  # pd+d
@@ -159,6 +165,19 @@ class Scenario(_Model):
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Scenario:
+        c = self.controller
+        if c.gain_schedule == "inertia":
+            if c.type != "didi":
+                raise ValueError(f'controller.gain_schedule = "inertia" is for didi, not '
+                                 f'{c.type}')
+            if c.K0 is not None:
+                raise ValueError('controller.K0: not allowed with gain_schedule = "inertia" '
+                                 '(the schedule replaces it)')
+        else:
+            given = [k for k in ("D_M", "mu_M", "eta") if getattr(c, k) is not None]
+            if given:
+                raise ValueError(f"controller.{given[0]}: only with gain_schedule = "
+                                 f'"inertia"')
         qm, qs = self.robot.q0_master, self.robot.q0_slave
         if qm is not None and qs is not None and len(qm) != len(qs):
             raise ValueError(
@@ -305,6 +324,9 @@ def resolve_gains(c: ControllerConfig, n: int) -> Gains:
             omega=_scalar(c.omega, "omega", s),
             K_v=_diag(c.K_v, n, "K_v", s), K_p=_diag(c.K_p, n, "K_p", s),
             P_eps=_diag(c.P_eps, n, "P_eps", s),
+            D_M=_scalar(c.D_M, "D_M", s) if c.D_M is not None else 0.0,
+            mu_M=_scalar(c.mu_M if c.mu_M is not None else c.mu, "mu_M", s),
+            eta=_scalar(c.eta, "eta", s) if c.eta is not None else 1.0,
         )
     if c.type == "didi-direct" and not np.array_equal(sites["master"].P, sites["slave"].P):
         raise ConfigError("controller.P: didi-direct (Theorem 1) needs one P for both sites")
@@ -313,6 +335,7 @@ def resolve_gains(c: ControllerConfig, n: int) -> Gains:
         P_hat=_diag(c.P_hat, n, "P_hat"), D_hat=_diag(c.D_hat, n, "D_hat"),
         gamma=c.gamma, nu=c.nu, psi=c.psi, kappa=c.kappa,
         master=sites["master"], slave=sites["slave"], K0_given=c.K0 is not None,
+        schedule=c.gain_schedule,
     )
 
 

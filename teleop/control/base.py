@@ -35,6 +35,7 @@ class Observation(NamedTuple):
     q: list[float]
     qd: list[float]
     qd2: float  # q'.q', summed by numpy: float(np.dot(qd, qd))
+    M: Any = None  # M(q) as n rows of n floats: read only by the inertia-scheduled didi
 
 
 class Remote:
@@ -111,6 +112,47 @@ class Didi:
         return tau, ProxyState(nqh, nqhd)
 
 
+class DidiScheduled(Didi):
+    """Didi with inertia-scheduled gains (issue 12, docs/theory.md section 8): eq. 34 with
+
+        K_i(q, q') = omega_i I + (sigma + psi/2 + sigma eta_i c_A ||q'||^2) M_i(q),
+        D_i(q) = D_i I + D_M_i M_i(q),
+
+    so ``tau = -omega s - M (k s + D_M q') - P e - D q'``, ``s = q' + sigma e``: one
+    matrix-vector product with the M(q) of the observation. ``c`` is the robot's c_A.
+    """
+
+    def __init__(self, g: Gains, site: Site, c: float, dt_s: float) -> None:
+        super().__init__(g, site, c, dt_s)
+        sg = g.site(site)
+        self.omega = sg.omega
+        self.D_M = sg.D_M
+        self._k0 = g.sigma + g.psi / 2.0
+        self._sigma_eta_c = g.sigma * sg.eta * c
+
+    def step(self, state: ProxyState, obs: Observation,
+             remote: Remote) -> tuple[list[float], ProxyState]:
+        sig, om, dm = self.sigma, self.omega, self.D_M
+        k = self._k0 + self._sigma_eta_c * obs.qd2
+        sl: list[float] = []
+        u: list[float] = []
+        base: list[float] = []
+        nqh: list[float] = []
+        nqhd: list[float] = []
+        for (_k0, p, d, a0, a1, a2, a3, b0, b1, b2, b3), x, v, h, hd, r in zip(
+                self._joints, obs.q, obs.qd, state.qh, state.qhd, remote.q, strict=True):
+            e = x - h
+            s = v + sig * e
+            sl.append(s)
+            u.append(k * s + dm * v)
+            base.append(-om * s - p * e - d * v)
+            nqh.append(a0 * h + a1 * hd + a2 * x + a3 * r)  # eq. 28, exact ZOH
+            nqhd.append(b0 * h + b1 * hd + b2 * x + b3 * r)
+        tau = [b - sum([m * y for m, y in zip(row, u, strict=True)])
+               for b, row in zip(base, obs.M, strict=True)]
+        return tau, ProxyState(nqh, nqhd)
+
+
 class _RobotCoupled:
     """A controller without state that sends its robot's position and velocity."""
 
@@ -178,8 +220,11 @@ _TYPES: dict[str, type[Didi] | type[DidiDirect] | type[PD] | type[PDD]] = {
 
 
 def make_controller(g: Gains, site: Site, c: float, dt_s: float) -> Controller:
-    """The controller of ``g.type`` for one site; ``c`` is that robot's Christoffel bound.
+    """The controller of ``g.type`` for one site; ``c`` is that robot's Christoffel bound
+    (``c``; ``c_A`` for the inertia schedule, whose step reads ``obs.M``).
 
     ``g`` must be resolved (K0 filled in, see ``teleop.theory.certificate.default_K0``).
     """
+    if g.schedule == "inertia":
+        return DidiScheduled(g, site, c, dt_s)
     return _TYPES[g.type](g, site, c, dt_s)

@@ -128,7 +128,11 @@ class SiteEngine:
         self.n = plan.n
         self.dt = plan.dt_s
         self.substeps = sc.run.physics_substeps
-        self.ctrl = make_controller(plan.gains, site, plan.constants[site].c, self.dt)
+        # the inertia schedule reads M(q) before the step (and uses c_A); the paper's gains
+        # keep the call order below (M after the physics step, for the telemetry)
+        self._sched = plan.gains.schedule == "inertia"
+        k = plan.constants[site]
+        self.ctrl = make_controller(plan.gains, site, k.c_A if self._sched else k.c, self.dt)
         self.q0 = plan.q0[site]
         self.state: Any = self.ctrl.initial_state(self.q0)  # the controller's (ProxyState: didi)
         robot.reset(self.q0)
@@ -188,6 +192,8 @@ class SiteEngine:
         rb = self.robot
         obs, q_a, qd_a = self._observe()
         q, qd = obs.q, obs.qd
+        if self._sched:
+            obs = obs._replace(M=rb.mass_matrix(q))
         ctrl, st = self.ctrl, self.state
         out = ctrl.outgoing(st, obs)
         remote = held.remote
@@ -243,7 +249,7 @@ class SiteEngine:
         counts["speed_over"] += speed_over
         counts["joint_limit"] += jl
         counts["age_over_dbar"] += age + self.dt > self._age_limit
-        M = rb.mass_matrix(q)
+        M = obs.M if self._sched else rb.mass_matrix(q)
         v2 = self.v2.push(np.array(out.qd))
         ext_norm = math.sqrt(ext_a.dot(ext_a))  # what np.linalg.norm computes
         # one row: VEC_FIELDS = q, qd, qh, qhd, tau, tau_ext, tau_cmd, remote_q, then M; then

@@ -5,6 +5,11 @@ theory or a controller sees it, it is one float vector of length n per site. Sym
 paper (Sections III-A, III-B): ``sigma``, ``sigma_hat``, ``P`` (P_i), ``P_hat``, ``D`` (D_i),
 ``D_hat``, ``K_hat``, ``M_hat``, ``Q`` (Q_i), ``gamma``, ``mu``, ``nu``, ``zeta``, ``omega``,
 ``psi``, ``K0``.
+
+Inertia-scheduled gains (``gain_schedule = "inertia"``, issue 12, docs/theory.md section 8):
+``K_i(q, q') = omega_i I + (sigma + psi/2 + sigma eta_i c_A ||q'||^2) M_i(q)`` and
+``D_i(q) = D_i I + D_M_i M_i(q)``; ``D_M`` (1/s), ``mu_M`` and ``eta`` are per site; ``K0`` is
+not used.
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ class SiteGains:
     K_v: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
     K_p: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
     P_eps: Vec = field(default_factory=lambda: np.zeros(0))  # pd+d only
+    D_M: float = 0.0  # inertia schedule: D_i(q) = D_i I + D_M M_i(q) (1/s)
+    mu_M: float = 1.0  # inertia schedule: Young multiplier of the D_M cross term
+    eta: float = 1.0  # inertia schedule: Young weight of the Christoffel cross term
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,7 @@ class Gains:
     master: SiteGains
     slave: SiteGains
     K0_given: bool = False  # True when the scenario set K0 (the certificate then checks it)
+    schedule: str = "none"  # "none" (the paper's gains) or "inertia" (module doc)
 
     def site(self, s: Site) -> SiteGains:
         return self.master if s == "master" else self.slave
