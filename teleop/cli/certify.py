@@ -47,6 +47,7 @@ def certificate_report(plan: Any) -> dict[str, Any]:
     d["robot"]["n"] = plan.n
     d["dbar"] = {"master_to_slave": plan.dbar["master"], "slave_to_master": plan.dbar["slave"]}
     d["controller"] = plan.gains.type
+    d["gain_schedule"] = plan.gains.schedule
     d["control_rate_hz"] = plan.scenario.s.run.control_rate_hz
     return d
 
@@ -57,16 +58,17 @@ def print_certificate(plan: Any, d: dict[str, Any]) -> None:
 
     con = Console()
     cert = plan.cert
-    con.print(f"[bold]{plan.scenario.name}[/]: {d['controller']} on {plan.robot.name} "
+    sched = " (inertia-scheduled gains)" if plan.gains.schedule == "inertia" else ""
+    con.print(f"[bold]{plan.scenario.name}[/]: {d['controller']}{sched} on {plan.robot.name} "
               f"(n={plan.n}), dbar m->s {plan.dbar['master']:.4g} s, s->m "
               f"{plan.dbar['slave']:.4g} s, {d['control_rate_hz']:.6g} Hz")
     rt = Table(title="robot constants (after margin)")
-    for col in ("site", "lambda1", "lambda2", "c", "margin", "samples"):
+    for col in ("site", "lambda1", "lambda2", "c", "c_A", "c_M", "margin", "samples"):
         rt.add_column(col)
     for s in ("master", "slave"):
         k = plan.constants[s]
-        rt.add_row(s, _fmt(k.lambda1), _fmt(k.lambda2), _fmt(k.c), _fmt(k.margin),
-                   str(k.n_samples))
+        rt.add_row(s, _fmt(k.lambda1), _fmt(k.lambda2), _fmt(k.c), _fmt(k.c_A), _fmt(k.c_M),
+                   _fmt(k.margin), str(k.n_samples))
     con.print(rt)
     if cert.conditions:
         t = Table(title=f"Theorem {cert.theorem} conditions (margin = min eig of lhs - rhs)")
@@ -96,6 +98,13 @@ def print_certificate(plan: Any, d: dict[str, Any]) -> None:
         sm.add_row(s, _fmt(c.damping), _fmt(c.stiffness), _fmt(c.mass), _fmt(c.qdot_max),
                    _fmt(c.value), "yes" if c.ok else "[red]NO[/]")
     con.print(sm)
+    if cert.speed is not None:
+        sp = ", ".join(f"{k} {_fmt(c.v_bound)} vs {_fmt(c.qdot_max)} rad/s"
+                       for k, c in cert.speed.items())
+        con.print(f"speed premise (V's bound vs qdot_max): {sp}: "
+                  + ("implied" if cert.speed_ok else "conditional (the run checks it)"))
+        con.print(f"drag {_fmt(d['drag_nms'])} N m s/rad; r_I_tight {_fmt(d['r_I_tight'])}, "
+                  f"r_A_tight {_fmt(d['r_A_tight'])}, r_lin {_fmt(d['r_lin'])} rad")
     for note in cert.notes:
         con.print(f"note: {note}")
     if cert.theorem != "none":

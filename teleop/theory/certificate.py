@@ -253,7 +253,7 @@ def default_K0(g: Gains, constants: Mapping[Site, RobotConstants]) -> Gains:
     ``rate`` is psi (Theorem 2) or kappa (Theorem 1, didi-direct). A K0 given by the scenario is
     kept; the certificate then checks it.
     """
-    if g.K0_given:
+    if g.K0_given or g.schedule == "inertia":  # the schedule has no K0 (docs/theory.md, 8)
         return g
     rate = g.kappa if g.type == "didi-direct" else g.psi
     out = g
@@ -328,6 +328,10 @@ def _theorem2(g: Gains, x: CertificateInputs, *, paper: bool) -> tuple[dict[str,
     I = np.ones(g.n)
     W = I - g.nu / 4.0 * g.D_hat
     Pbar: dict[Site, Vec] = {}
+    if g.schedule == "inertia":
+        if paper:  # the paper has no scheduled gains: nothing to show as printed
+            return {}, math.nan
+        return _theorem2_scheduled(g, x)
     for s in SITES:
         c = x.constants[s].c
         sg = g.site(s)
@@ -388,6 +392,75 @@ def _theorem2(g: Gains, x: CertificateInputs, *, paper: bool) -> tuple[dict[str,
     return conds, delta
 
 
+def _proxy_conditions(g: Gains, x: CertificateInputs, conds: dict[str, Condition]) -> None:
+    """W, Ktil_i, Dtil_i of Theorem 2 with errata 3, 5, 6, 7 (shared by both gain forms)."""
+    sig, sh, psi = g.sigma, g.sigma_hat, g.psi
+    I = np.ones(g.n)
+    W = I - g.nu / 4.0 * g.D_hat
+    conds["W"] = _diag_condition("W", W, 0 * I, strict=True, equation="eq. 48", terms=(I,))
+    for s in SITES:
+        j = other(s)
+        sg, sj = g.site(s), g.site(j)
+        f = _delay_factor(g.gamma, x.dbar[j], paper=False)
+        amp = sh * sg.K_hat + 1.0
+        delay_term = f * amp * g.P_hat * (1.0 / sj.Q) * g.P_hat * amp
+        zeta_term = sh * sg.zeta * sg.M_hat * (g.P_hat ** 2 + sg.P ** 2) * sg.M_hat
+        lhs = sg.K_hat - zeta_term - delay_term
+        conds[f"Ktil_{s[0]}"] = _diag_condition(
+            f"Ktil_{s[0]}", lhs, psi / 2.0 * sg.M_hat, strict=False, equation="eq. 44, 50",
+            terms=(sg.K_hat, zeta_term, delay_term))
+    for s in SITES:
+        j = other(s)
+        lam2 = x.constants[s].lambda2
+        sg, sj = g.site(s), g.site(j)
+        lhs = (1.0 - sh / g.nu) * g.D_hat
+        zt = sh / sg.zeta + sh / (2.0 * sj.zeta)
+        rhs = x.dbar[s] * sg.Q + (sig * lam2 / 2.0 + zt) * I
+        conds[f"Dtil_{s[0]}"] = _diag_condition(
+            f"Dtil_{s[0]}", lhs, rhs, strict=False, equation="eq. 44, 50")
+
+
+def _theorem2_scheduled(g: Gains, x: CertificateInputs) -> tuple[dict[str, Condition], float]:
+    """Theorem 2 for the inertia-scheduled gains (docs/theory.md, section 8).
+
+    Kbar_i = psi/2 M_i(q) holds by construction (margin 0). Pbar_i uses the lower bound over the
+    box (M <= lambda_2 I); Dbar_i(q) = a_i + b_i M_i(q) is checked at both ends of M's spectrum
+    (exact: affine in the eigenvalue). W, Ktil, Dtil, delta: as for the paper's gains.
+    """
+    conds: dict[str, Condition] = {}
+    sig, sh = g.sigma, g.sigma_hat
+    I = np.ones(g.n)
+    Pbar: dict[Site, Vec] = {}
+    for s in SITES:
+        k = x.constants[s]
+        sg = g.site(s)
+        # 8.3: Pbar_i = sigma P_i - sigma/4 (mu_i D_i + mu_M D_M lambda_2 + c_A/eta) > 0
+        Pbar[s] = sig * sg.P - sig / 4.0 * (sg.mu * sg.D + (sg.mu_M * sg.D_M * k.lambda2
+                                                            + k.c_A / sg.eta) * I)
+        conds[f"Pbar_{s[0]}"] = _diag_condition(
+            f"Pbar_{s[0]}", Pbar[s], 0 * I, strict=True, equation="theory.md 8 (eq. 44, 48)",
+            terms=(sig * sg.P,))
+    for s in SITES:
+        # 8.2: Kbar_i = K_i - omega_i I - sigma (1 + eta c_A ||q'||^2) M_i = psi/2 M_i
+        conds[f"Kbar_{s[0]}"] = Condition(f"Kbar_{s[0]}", 0.0, 1.0, False,
+                                          "by construction (theory.md 8)")
+    for s in SITES:
+        k = x.constants[s]
+        sg = g.site(s)
+        a = (1.0 - sig / sg.mu) * sg.D - sh / (2.0 * sg.zeta)  # the constant part, per joint
+        b = (1.0 - sig / sg.mu_M) * sg.D_M - sig / 2.0  # the M part
+        for tag, m in (("l1", k.lambda1), ("l2", k.lambda2)):
+            lhs = a + b * m
+            conds[f"Dbar_{s[0]}_{tag}"] = _diag_condition(
+                f"Dbar_{s[0]}_{tag}", lhs, 0 * I, strict=False,
+                equation=f"theory.md 8 (eq. 44), M at lambda_{tag[1]}",
+                terms=(sg.D, sh / (2.0 * sg.zeta) * I, abs(sg.D_M * m) * I, sig * m * I))
+    _proxy_conditions(g, x, conds)
+    if not all(np.all(np.isfinite(v)) for v in Pbar.values()):  # no c_A: no certificate
+        return conds, -math.inf
+    return conds, delta_of(g, ptilde(g, Pbar))
+
+
 def _tau2(x: CertificateInputs) -> float:
     return x.tau_h_max ** 2 + x.tau_e_max ** 2
 
@@ -428,6 +501,10 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         conds_p, delta_p = _theorem2(g, x, paper=True)
         kappa = min(g.psi, delta, g.gamma)
         kappa_p = min(g.psi, delta_p, g.gamma)
+        if g.schedule == "inertia":
+            kappa_p = math.nan
+            notes.append("inertia-scheduled gains (docs/theory.md, section 8): the paper's "
+                         "conditions as printed do not apply; Kbar holds by construction")
         omega = min(g.master.omega, g.slave.omega)
         p_prime = float(min(np.min(g.master.P), np.min(g.slave.P), np.min(g.P_hat)))
         V0 = initial_V_theorem2(g, x.q0["master"], x.q0["slave"]) \
@@ -442,7 +519,9 @@ def certify(g: Gains, x: CertificateInputs) -> Certificate:
         return Certificate("2", conds, conds_p, delta, delta_p, kappa, kappa_p, omega, p_prime,
                            V0, tau2, r_I, r_A, r_Ip, r_Ap, dict(sampled), K0, notes,
                            speed=dict(speed), w_tight=w, r_I_tight=r_It, r_A_tight=r_At,
-                           drag_nms=linear.drag_nms(g, x.dbar), lin_source=(g, x))
+                           drag_nms=linear.drag_nms(
+                               g, x.dbar, {s: x.constants[s].lambda2 for s in SITES}),
+                           lin_source=(g, x))
     if g.type == "didi-direct":
         conds = _theorem1(g, x)
         kappa = g.kappa

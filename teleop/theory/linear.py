@@ -57,6 +57,8 @@ def drag_per_joint(g: Gains, d_m: float, d_s: float) -> Arr:
     """
     sig = g.sigma
     m, s = g.master, g.slave
+    if g.schedule == "inertia":
+        raise ValueError("the inertia schedule's drag needs lambda_2: drag_scheduled")
     slave_part = (s.K0 + s.D) / (sig * s.K0 + s.P)
     if g.type == "didi-direct":
         return np.asarray(m.K0 + m.D + (sig * m.K0 + m.P) * ((d_m + d_s) + slave_part), float)
@@ -68,12 +70,47 @@ def drag_per_joint(g: Gains, d_m: float, d_s: float) -> Arr:
     return np.asarray(m.K0 + m.D + (1.0 + sig * m.K0 / m.P) * inner, float)
 
 
-def drag_nms(g: Gains, dbar: Mapping[Site, float]) -> float | None:
+def drag_scheduled(g: Gains, lambda2: Mapping[Site, float], d_m: float, d_s: float) -> Arr:
+    """``drag_per_joint`` for the inertia schedule (docs/theory.md, 8.6): the same ramp solution
+    with K_i = omega_i I + (sigma + psi/2) M_i and D_i = D_i I + D_M_i M_i (speed -> 0), every
+    term a polynomial in M_i and increasing in its eigenvalue, so the largest eigenvalue over
+    the box is the formula with M_i at lambda_i2 (exact for gains that are multiples of I)."""
+    sig = g.sigma
+    kk = sig + g.psi / 2.0
+    K = {site: g.site(site).omega + kk * lambda2[site] for site in SITES}
+    D = {site: g.site(site).D + g.site(site).D_M * lambda2[site] for site in SITES}
+    m, s = g.master, g.slave
+    A = {site: (g.site(site).K_hat + g.D_hat) / (g.sigma_hat * g.site(site).K_hat + 1.0)
+         for site in SITES}
+    slave_part = (K["slave"] + D["slave"]) / (sig * K["slave"] + s.P)
+    inner = A["master"] + A["slave"] + g.P_hat * (d_m + d_s) + s.P * slave_part
+    return np.asarray(K["master"] + D["master"] + (1.0 + sig * K["master"] / m.P) * inner, float)
+
+
+def drag_nms(g: Gains, dbar: Mapping[Site, float],
+             lambda2: Mapping[Site, float] | None = None) -> float | None:
     """The drag the operator feels, both delays at their bounds, the largest over joints
-    (N m s/rad). None for the baselines."""
+    (N m s/rad; for the inertia schedule the largest over the box, which needs ``lambda2``).
+    None for the baselines."""
     if g.type not in ("didi", "didi-direct"):
         return None
+    if g.schedule == "inertia":
+        if lambda2 is None:
+            raise ValueError("the inertia schedule's drag needs lambda_2")
+        return float(np.max(drag_scheduled(g, lambda2, dbar["master"], dbar["slave"])))
     return float(np.max(drag_per_joint(g, dbar["master"], dbar["slave"])))
+
+
+def robot_gains(g: Gains, site: Site, M: Arr) -> tuple[Arr, Arr]:
+    """(K + D, sigma K + P) of the frozen loop at M (n x n): diagonal for the paper's gains,
+    K = omega I + (sigma + psi/2) M, D = D I + D_M M for the inertia schedule."""
+    sg = g.site(site)
+    Mi = np.asarray(M, float)
+    if g.schedule == "inertia":
+        K = sg.omega * np.eye(g.n) + (g.sigma + g.psi / 2.0) * Mi
+        KD = K + np.diag(sg.D) + sg.D_M * Mi
+        return KD, g.sigma * K + np.diag(sg.P)
+    return np.diag(sg.K0 + sg.D), np.diag(g.sigma * sg.K0 + sg.P)
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,10 +134,15 @@ def loop_matrix(g: Gains, M: Mapping[Site, Arr], s: CArr, d_m: float, d_s: float
         r, h = slice(i * n, (i + 1) * n), slice((2 + i) * n, (3 + i) * n)
         j = SITES.index(other(site))
         hj = slice((2 + j) * n, (3 + j) * n)
-        stiff = g.sigma * sg.K0 + sg.P
         Mi = np.asarray(M[site], float)
-        A[:, r, r] = s2 * Mi[None] + _diag(s1 * (sg.K0 + sg.D)[None] + stiff[None])
-        A[:, r, h] = _diag(np.broadcast_to(-stiff, (F, n)))
+        if g.schedule == "inertia":
+            KD, St = robot_gains(g, site, Mi)
+            A[:, r, r] = s2 * Mi[None] + s[:, None, None] * KD[None] + St[None]
+            A[:, r, h] = -St[None]
+        else:
+            stiff = g.sigma * sg.K0 + sg.P
+            A[:, r, r] = s2 * Mi[None] + _diag(s1 * (sg.K0 + sg.D)[None] + stiff[None])
+            A[:, r, h] = _diag(np.broadcast_to(-stiff, (F, n)))
         a = g.sigma_hat * sg.K_hat + 1.0
         A[:, h, h] = _diag(s1 * s1 * sg.M_hat[None] + s1 * (sg.K_hat + g.D_hat)[None]
                            + (a * (sg.P + g.P_hat))[None])
@@ -163,10 +205,17 @@ def frequency_range(g: Gains, M: Mapping[Site, Arr], dbar: Mapping[Site, float])
     for site in SITES:
         sg = g.site(site)
         lam = np.linalg.eigvalsh(np.asarray(M[site], float))
-        stiff = g.sigma * sg.K0 + sg.P
+        if g.schedule == "inertia":
+            KD, St = robot_gains(g, site, np.asarray(M[site], float))
+            kd = np.linalg.eigvalsh(KD)
+            st = np.linalg.eigvalsh(St)
+            kd_hi, kd_lo, st_hi, st_lo = float(kd[-1]), float(kd[0]), float(st[-1]), float(st[0])
+        else:
+            stiff = g.sigma * sg.K0 + sg.P
+            kd_hi, kd_lo = float(np.max(sg.K0 + sg.D)), float(np.min(sg.K0 + sg.D))
+            st_hi, st_lo = float(np.max(stiff)), float(np.min(stiff))
         for m in (float(lam[0]), float(lam[-1])):
-            r = [math.sqrt(float(np.max(stiff)) / m), math.sqrt(float(np.min(stiff)) / m),
-                 float(np.max(sg.K0 + sg.D)) / m, float(np.min(sg.K0 + sg.D)) / m]
+            r = [math.sqrt(st_hi / m), math.sqrt(st_lo / m), kd_hi / m, kd_lo / m]
             slow += r
             fast += r
         a = g.sigma_hat * sg.K_hat + 1.0

@@ -67,6 +67,8 @@ def period_map(m: float, b: float, k: float, dt: float, substeps: int) -> Arr:
 
 
 def spectral_radius(A: Arr) -> float:
+    if not np.all(np.isfinite(A)):  # a gain or constant that is not a number: no verdict
+        return math.nan
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
@@ -75,6 +77,9 @@ def check_site(site: Site, g: Gains, con: RobotConstants, *, qdot_max: float, dt
     """One site's check: today's closed-form value and the spectral radius of the period map."""
     sg = g.site(site)
     v, dt = qdot_max, dt_s
+    if g.schedule == "inertia":
+        return _check_scheduled(site, g, con, qdot_max=v, dt_s=dt, substeps=substeps,
+                                rho_margin=rho_margin)
     if g.type in ("didi", "didi-direct"):
         K0 = float(np.max(sg.K0))
         b = K0 + 3.0 * g.sigma * con.c * v * v + float(np.max(sg.D))
@@ -89,3 +94,35 @@ def check_site(site: Site, g: Gains, con: RobotConstants, *, qdot_max: float, dt
     value = b * dt / m + k * dt * dt / (2.0 * m)
     rho = spectral_radius(period_map(m, b, k, dt, substeps))
     return SampledCheck(site, value, b, k, m, dt, v, substeps, rho, rho_margin)
+
+
+def scheduled_mode(g: Gains, site: Site, con: RobotConstants, m: float,
+                   v: float) -> tuple[float, float]:
+    """(b, k) of the mode of mass m for the inertia-scheduled gains (docs/theory.md, 8.5):
+    the M-proportional parts give rates that do not depend on m,
+
+        b = (omega + D) + (sigma + psi/2 + D_M + 3 sigma eta c_A v^2) m,
+        k = (P + sigma omega) + sigma (sigma + psi/2 + sigma eta c_A v^2) m
+
+    (exact at v -> 0 with M frozen; the speed term's factor 3, as in the scalar check, is the
+    largest slope of the speed-dependent gain along q')."""
+    sg = g.site(site)
+    sp = g.sigma * sg.eta * con.c_A * v * v
+    kk = g.sigma + g.psi / 2.0
+    b = sg.omega + float(np.max(sg.D)) + (kk + sg.D_M + 3.0 * sp) * m
+    k = float(np.max(sg.P)) + g.sigma * sg.omega + g.sigma * (kk + sp) * m
+    return b, k
+
+
+def _check_scheduled(site: Site, g: Gains, con: RobotConstants, *, qdot_max: float,
+                     dt_s: float, substeps: int, rho_margin: float) -> SampledCheck:
+    """The per-mode check of the inertia schedule. For substeps == 1 the Jury value
+    b dt/m + k dt^2/(2m) is non-increasing in m, so m = lambda_1 decides; with substeps > 1 each
+    Jury condition is affine in 1/m, so rho is taken at both ends of M's spectrum."""
+    dt = dt_s
+    m = con.lambda1
+    b, k = scheduled_mode(g, site, con, m, qdot_max)
+    value = b * dt / m + k * dt * dt / (2.0 * m)
+    rho = max(spectral_radius(period_map(mm, *scheduled_mode(g, site, con, mm, qdot_max), dt,
+                                         substeps)) for mm in (con.lambda1, con.lambda2))
+    return SampledCheck(site, value, b, k, m, dt, qdot_max, substeps, rho, rho_margin)
