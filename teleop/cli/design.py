@@ -30,6 +30,7 @@ from teleop.theory.design import (
     design,
     min_rate_for,
 )
+from teleop.theory.design.scheduled import SCHED_NAMES, ScheduledDesign, design_scheduled
 
 #: the scenario loader's limit on control_rate_hz
 RATE_MAX_HZ = 20000.0
@@ -67,6 +68,9 @@ def register(sub: Any) -> None:
                    help="certify every start at rest in the joint box with "
                         "||q_m(0) - q_s(0)|| <= RAD (V0 of the worst; written to "
                         "robot.start_error_max_rad; default 0.5, 0: equal starts only)")
+    p.add_argument("--gain-schedule", choices=("none", "inertia"), default="none",
+                   help='"inertia": design the inertia-scheduled didi (docs/theory.md, '
+                        "section 8; K and D scale with M(q)); default none, the paper's gains")
     p.add_argument("--target-r-a", type=float, metavar="RAD", default=None,
                    help="also report the lowest control rate at which r_A reaches this")
     p.add_argument("--eps", type=float, default=1e-4,
@@ -186,6 +190,11 @@ def cmd_design(a: argparse.Namespace) -> int:
                           f"box's diagonal ({diag:.6g} rad)")
     vbar = vbar_default if a.qdot_max is None else float(a.qdot_max)
     k = constants_for(urdf)
+    if a.gain_schedule == "inertia":
+        if a.target_r_a is not None or a.torque_max is not None:
+            raise ConfigError("--target-r-a and --torque-max are not supported with "
+                              "--gain-schedule inertia")
+        return _cmd_design_scheduled(a, urdf, robot_name, n, vbar, k, t0)
     spec = DesignSpec(constants=k, dbar_s=a.delay_max, tau_h_max=a.tau_h, tau_e_max=a.tau_e,
                       rate_hz=a.rate, qdot_max=vbar, torque_max_nm=a.torque_max,
                       gravity_max_nm=g_max, margin=a.margin, sampled_margin=a.sampled_margin,
@@ -321,3 +330,100 @@ def _print_design(o: dict[str, Any]) -> None:
                   f"(best {o['r_A']:.6g} rad); lowest rate reaching it: "
                   f"{_rate_text(o['min_rate_hz'])}")
     con.print(f"design time {o['design_time_s']:.2f} s")
+
+
+def scheduled_scenario_text(d: ScheduledDesign, urdf: str) -> str:
+    """The designed inertia-scheduled scenario (gains in full precision)."""
+    s = d.spec
+    lines = [
+        "# Designed by `teleop design --gain-schedule inertia`: symmetric scalar didi gains",
+        "# scheduled with each robot's M(q) (docs/theory.md, section 8), both sites, every joint,",
+        f"# minimising r_A = {d.r_A!r} rad.",
+    ]
+    if s.drag_max_nms is not None:
+        lines.append(f"# subject to drag_nms <= {float(s.drag_max_nms)!r} N m s/rad.")
+    lines += ["", "[run]", f"control_rate_hz = {float(s.rate_hz)!r}", "", "[robot]",
+              f"urdf = {json.dumps(urdf)}", f"qdot_max_rad_s = {float(s.qdot_max)!r}"]
+    if s.start_error_max_rad > 0:
+        lines.append(f"start_error_max_rad = {float(s.start_error_max_rad)!r}")
+    lines += ["", "[controller]", 'type = "didi"', 'gain_schedule = "inertia"']
+    lines += [f"{k} = {float(d.gains[k])!r}" for k in (*PARAM_NAMES, *SCHED_NAMES)]
+    lines += ["", "[network]", f"delay_max_s = {float(s.dbar_s)!r}", "",
+              "[operator]", f"tau_max_nm = {float(s.tau_h_max)!r}", "",
+              "[environment]", f"tau_max_nm = {float(s.tau_e_max)!r}", ""]
+    return "\n".join(lines)
+
+
+def _cmd_design_scheduled(a: argparse.Namespace, urdf: str, robot_name: str, n: int,
+                          vbar: float, k: Any, t0: float) -> int:
+    """``teleop design --gain-schedule inertia``: the search of ``design.scheduled``, then the
+    scenario's certificate, exactly as ``teleop certify`` computes it."""
+    from teleop.cli.certify import certificate_report, print_certificate
+    from teleop.plan import make_plan
+    from teleop.scenario import parse_scenario
+
+    spec = DesignSpec(constants=k, dbar_s=a.delay_max, tau_h_max=a.tau_h, tau_e_max=a.tau_e,
+                      rate_hz=a.rate, qdot_max=vbar, margin=a.margin,
+                      sampled_margin=a.sampled_margin, eps=a.eps, drag_max_nms=a.drag_max,
+                      start_error_max_rad=a.start_error_max)
+    try:
+        d = design_scheduled(spec, seed=a.seed)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    out: dict[str, Any] = {
+        "feasible": d.feasible, "gain_schedule": "inertia", "robot": robot_name, "urdf": urdf,
+        "n": n, "rate_hz": a.rate, "dbar_s": a.delay_max, "tau_h_max_nm": a.tau_h,
+        "tau_e_max_nm": a.tau_e, "qdot_max_rad_s": vbar, "drag_max_nms": a.drag_max,
+        "constants": k.to_dict(), "margin": a.margin, "sampled_limit": spec.sampled_limit,
+        "message": d.message, "binding": d.binding, "notes": list(d.notes),
+        "start_error_max_rad": a.start_error_max,
+        "design_time_s": time.perf_counter() - t0,
+    }
+    if not d.feasible:
+        out.update({"r_A": None, "gains": None})
+        if a.json:
+            print(json.dumps(out, indent=2))
+        else:
+            print(f"teleop design: {d.message}")
+        return 1
+    text = scheduled_scenario_text(d, urdf)
+    path = Path(a.out) if a.out else None
+    plan = make_plan(parse_scenario(text, source=str(path or "designed scenario"), path=path),
+                     constants={"master": k, "slave": k})
+    cert = plan.cert
+    if not (cert.feasible and cert.sampled_ok):
+        raise TeleopError("internal: the designed gains do not pass the certificate "
+                          f"(feasible {cert.feasible}, sampled {cert.sampled_ok})")
+    if path is not None:
+        try:
+            path.write_text(text)
+        except OSError as e:
+            raise ConfigError(f"--out {path}: cannot write: {e}") from None
+    if not cert.speed_ok:
+        out["notes"].append(
+            "the speed bound V implies exceeds qdot_max: the sampled verdict is conditional "
+            "(stable while ||q'|| <= qdot_max, which the run checks)")
+    out.update({
+        "r_A": cert.r_A, "r_I": cert.r_I, "kappa": cert.kappa, "delta": cert.delta,
+        "omega": cert.omega, "p_prime": cert.p_prime, "V0": cert.V0, "tau2": cert.tau2,
+        "r_A_tight": cert.r_A_tight, "drag_nms": cert.drag_nms, "speed_ok": cert.speed_ok,
+        "gains": dict(d.gains),
+        "condition_margins": {kk: c.margin for kk, c in cert.conditions.items()},
+        "out": str(path) if path else None, "total_time_s": time.perf_counter() - t0,
+    })
+    if a.json:
+        out["scenario_toml"] = text
+        out["certificate"] = certificate_report(plan)
+        print(json.dumps(out, indent=2))
+        return 0
+    print_certificate(plan, certificate_report(plan))
+    print(f"r_A = {cert.r_A:.6g} rad; kappa = {cert.kappa:.6g}, omega = {cert.omega:.6g}, "
+          f"p' = {cert.p_prime:.6g}; drag {cert.drag_nms:.6g} N m s/rad")
+    for note in out["notes"]:
+        print(f"note: {note}")
+    if path is None:
+        print("\n# ---- scenario (use --out FILE to write it) ----")
+        print(text)
+    else:
+        print(f"scenario written to {path}")
+    return 0
