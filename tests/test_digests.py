@@ -29,6 +29,10 @@ PINNED = {
         "d5623c24b98560ee02926341631e4e57d511ef89d9e1ab1449e6088d2b190125",
     "scenarios/iiwa_wall.toml":
         "9f8b23725ef19c889fbe66929d6bb216bf63528553d08c52d8dab2ac50160d62",
+    "scenarios/iiwa_free_scheduled.toml":
+        "94264223304370fea4f75db73332262d03c48468e941a5fe6dbde38bf086581d",
+    "scenarios/iiwa_wall_scheduled.toml":
+        "f2fdbadd1c31ca38a7b69b3bbc38e02f4dccbd2b0ed6785f0dfa583174e79a74",
     "scenarios/planar2_jitter_loss.toml":
         "9c1208b5ba94b8e93a43a6c4810b0e8e6335a76ef1d3f02fb900591d377332f8",
     "scenarios/planar2_varying_delay.toml":
