@@ -31,7 +31,8 @@ from bench._common import ROOT, SCENARIOS, print_machine  # noqa: E402
 from teleop.plan import Plan, make_plan  # noqa: E402
 from teleop.scenario import load_scenario  # noqa: E402
 
-CASES = {"planar2": "planar2_const20ms.toml", "iiwa": "iiwa_const20ms.toml"}
+CASES = {"planar2": "planar2_const20ms.toml", "iiwa": "iiwa_const20ms.toml",
+         "iiwa_sched": "iiwa_sched_const20ms.toml"}  # iiwa_sched: the inertia schedule
 
 
 def plan_of(case: str, duration_s: float) -> Plan:

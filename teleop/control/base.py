@@ -13,6 +13,7 @@ loop may sum in another order than numpy's dot, which the trajectories were pinn
 
 from __future__ import annotations
 
+from operator import mul
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -148,8 +149,8 @@ class DidiScheduled(Didi):
             base.append(-om * s - p * e - d * v)
             nqh.append(a0 * h + a1 * hd + a2 * x + a3 * r)  # eq. 28, exact ZOH
             nqhd.append(b0 * h + b1 * hd + b2 * x + b3 * r)
-        tau = [b - sum([m * y for m, y in zip(row, u, strict=True)])
-               for b, row in zip(base, obs.M, strict=True)]
+        # M (k s + D_M q'), row by row: map(mul) is a quarter of a comprehension's cost
+        tau = [b - sum(map(mul, row, u)) for b, row in zip(base, obs.M, strict=True)]
         return tau, ProxyState(nqh, nqhd)
 
 
