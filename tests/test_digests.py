@@ -33,6 +33,10 @@ PINNED = {
         "94264223304370fea4f75db73332262d03c48468e941a5fe6dbde38bf086581d",
     "scenarios/iiwa_wall_scheduled.toml":
         "f2fdbadd1c31ca38a7b69b3bbc38e02f4dccbd2b0ed6785f0dfa583174e79a74",
+    "scenarios/panda_free_scheduled.toml":
+        "e086e6a0c24f87151b83c5dfc2e8e6b2bae41765a2cc5f73a118e0fd8ecf25c9",
+    "scenarios/panda_wall_scheduled.toml":
+        "77225bcae166755299b368db41bec2af73fa9a16ee94f5bc15e1b1982a3b3c1f",
     "scenarios/planar2_jitter_loss.toml":
         "9c1208b5ba94b8e93a43a6c4810b0e8e6335a76ef1d3f02fb900591d377332f8",
     "scenarios/planar2_varying_delay.toml":

@@ -1,4 +1,4 @@
-"""The shipped inertia-scheduled iiwa scenarios (issue 12): certified, the Goal's comparison with
+"""The shipped inertia-scheduled iiwa and panda scenarios (issue 12): certified, the Goal's comparison with
 the paper's scalar gains designed under the same constraints, and a three-process lockstep run
 (real PyBullet, Zenoh, Rerun) with no tick over its envelope or its V bound."""
 
@@ -16,7 +16,8 @@ from teleop.scenario import load_scenario
 from teleop.theory.design import DesignSpec, design
 from teleop.theory.design.scheduled import design_scheduled
 
-SCENARIOS = ["scenarios/iiwa_free_scheduled.toml", "scenarios/iiwa_wall_scheduled.toml"]
+SCENARIOS = ["scenarios/iiwa_free_scheduled.toml", "scenarios/iiwa_wall_scheduled.toml",
+             "scenarios/panda_free_scheduled.toml", "scenarios/panda_wall_scheduled.toml"]
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)
@@ -54,3 +55,5 @@ def test_lockstep_run_keeps_the_certified_bounds(tmp_path: Path, scenario: str) 
     assert not s["certified_bound_broken"]
     assert s["V"]["max_ratio_to_bound"] < 1.0
     assert rrd.stat().st_size > 0
+    if "wall" in scenario:  # the slave does reach the wall, within tau_e's bound
+        assert 0 < s["torque"]["tau_e_max_norm"] <= s["torque"]["tau_e_bound"]
