@@ -24,17 +24,17 @@ from _bare import run_bare  # noqa: E402
 DURATION_S = 2.0
 PINNED = {
     "scenarios/demo.toml":
-        "8ed4b556526fe1079402f17c20c7686b34fd86fdd4aadc34777da54af3b55fb8",
+        "6e1b5590f46bb6902f8125dc67d6cd952d5ec29dea26d11b5fc94799f6db728e",
     "scenarios/iiwa_free.toml":
         "d5623c24b98560ee02926341631e4e57d511ef89d9e1ab1449e6088d2b190125",
     "scenarios/iiwa_wall.toml":
         "9f8b23725ef19c889fbe66929d6bb216bf63528553d08c52d8dab2ac50160d62",
     "scenarios/planar2_jitter_loss.toml":
-        "9c1208b5ba94b8e93a43a6c4810b0e8e6335a76ef1d3f02fb900591d377332f8",
+        "5303db30e67bf781c3d21f2ee980b659f3b558cd8ed17695a742105d63cdb9d4",
     "scenarios/planar2_varying_delay.toml":
-        "db04c806e080886e662e5471b02980dc12e6d3ab072636fa97527a51b6804f38",
+        "b19e5cd7e950252f81d1f6fc2a2865f99cf83bfded26cbe1f855a17be8243326",
     "scenarios/planar2_wall.toml":
-        "e61ce299b71804311e557892f9039f556d29237982d6593ed7208c8d62ffe65c",
+        "6d9da14777f0bce8fe79010716945bc05e841c748072aac32e763ed302d8996b",
     "bench/scenarios/iiwa_const20ms.toml":
         "c11a51e847e7b0f81726baaa282d461b7937edd71007e3f83019fc09ca256f2c",
     "bench/scenarios/planar2_const0.toml":

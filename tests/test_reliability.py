@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -329,7 +330,7 @@ def test_broken_urdf_is_one_line_exit_2(tmp_path):
 
 def test_uncertified_scenario_needs_the_flag(tmp_path):
     f = tmp_path / "s.toml"
-    f.write_text((SCENARIOS / "demo.toml").read_text().replace("D = 1.5", "D = 0.1"))
+    f.write_text(re.sub(r"(?m)^D = .*$", "D = 0.1", (SCENARIOS / "demo.toml").read_text()))
     p = teleop("run", str(f), "--duration", "0.5", check=False, timeout=60)
     assert p.returncode == 2 and "--allow-uncertified" in p.stderr
     assert "Dbar" in p.stderr

@@ -18,7 +18,8 @@ from teleop.lab.cells import expand
 from teleop.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "scenarios" / "demo.toml"
+# known hand-picked gains (the shipped demo is designed and may be re-designed)
+DEMO = ROOT / "tests" / "scenarios" / "planar2_hand_gains.toml"
 
 
 def spec(tmp: Path, text: str, name: str = "spec.toml") -> sp.SweepSpec:

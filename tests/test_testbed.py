@@ -13,9 +13,19 @@ pytestmark = pytest.mark.slow
 DEMO = SCENARIOS / "demo.toml"
 
 
+#: the drag the demo was designed for (`teleop design --drag-max 10`, see its header)
+DEMO_DRAG_MAX_NMS = 10.0
+
+
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    return run_summary(tmp_path_factory.mktemp("demo"), DEMO)
+def demo_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demo")
+    return run_summary(d, DEMO, "--save", str(d / "demo.rrd")), d / "demo.rrd"
+
+
+@pytest.fixture(scope="module")
+def demo(demo_run):
+    return demo_run[0]
 
 
 def test_certified_lockstep_run_stays_inside_the_envelope_and_returns(demo):
@@ -27,8 +37,36 @@ def test_certified_lockstep_run_stays_inside_the_envelope_and_returns(demo):
     assert v["V_over_bound_ticks"] == 0
     assert e["max"] <= b["r_I"]
     assert e["initial"] == pytest.approx(0.5, abs=1e-9)  # ||[0.4, 0.3]||
-    # released at 4 s, back below 1 % of the initial error by the end
-    assert e["final"] < 0.01 * e["initial"]
+    # released at 4 s, back below 2 % of the initial error by the end (measured 1.2 %)
+    assert e["final"] < 0.02 * e["initial"]
+
+
+def test_demo_is_certified_movable_and_tracks_within_the_tight_radius(demo_run):
+    """The out-of-the-box show: a certified design with a drag a hand can push, whose error
+    stays under the tight radii, and a slave that visibly travels to the master (read back
+    from the run's Rerun recording)."""
+    import numpy as np
+
+    from teleop.recording.reader import read_recording
+
+    s, rrd = demo_run
+    b, e, v = s["bounds"], s["error"], s["violations"]
+    assert s["certified_bound_broken"] is False and s["broken_premises"] == []
+    assert 0.0 < b["drag_nms"] <= DEMO_DRAG_MAX_NMS * (1 + 1e-6)
+    # the proof's slack within 2x of the linearized worst case (1.95x when designed)
+    assert b["r_lin"] <= b["r_A_tight"] <= 2.0 * b["r_lin"]
+    assert v["envelope_tight_ticks"] == 0
+    assert e["max"] <= b["r_I_tight"]
+    # held (the last second before the release) and after the release: inside S_A, tight
+    assert e["steady"] <= b["r_A_tight"] and e["max_after_release"] <= b["r_A_tight"]
+    view = read_recording(rrd).view()
+    qs = view.slave["q"]
+    assert len(qs) == s["ticks"]
+    path = float(np.sum(np.linalg.norm(np.diff(qs, axis=0), axis=1)))
+    peak = float(np.max(np.linalg.norm(view.slave["qd"], axis=1)))
+    moved = float(np.linalg.norm(qs[-1] - qs[0]))
+    # measured 0.60 rad of path, 0.34 rad/s peak; a locked arm (drag ~1e8) moves ~1e-4 rad
+    assert path > 0.3 and peak > 0.15 and moved > 0.2
 
 
 def test_ages_never_exceed_the_delay_bound(demo):

@@ -92,7 +92,8 @@ def test_drag_against_the_testbed_loop() -> None:
                                                                             np.ndarray]:
             return tau, tau
 
-    res = run_single(plan, agents={"master": Push()}, n_ticks=6000)
+    # 20 s: the designed demo's slowest mode has not settled at 6 s (4 % off there)
+    res = run_single(plan, agents={"master": Push()}, n_ticks=20000)
     d = {s: res.delay_ticks[s] * plan.dt_s for s in ("master", "slave")}
     qd = res.view.master["qd"]
     v = float(np.mean(qd[-500:, 0]))
