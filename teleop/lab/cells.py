@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from teleop.errors import ConfigError
+from teleop.lab.design import PREFIX as DESIGN_PREFIX
+from teleop.lab.design import is_design_key
 from teleop.lab.dotted import copy_data, get_dotted, set_dotted, unset_dotted
 from teleop.lab.spec import FILE_KEYS, SweepSpec, Variant, named_robot
 
@@ -35,6 +37,7 @@ class Cell:
     key: str
     claim: dict[str, Any] | None  # the claim scenario (certificate only), or None
     spec: SweepSpec
+    design: dict[str, Any] | None = None  # design constraints: gains by `teleop design`
 
     def effective(self) -> dict[str, Any]:
         """Plain columns taken from the effective scenario (whatever set them)."""
@@ -89,13 +92,17 @@ def _file_digest(p: Path) -> str:
 
 
 def cell_key(scenario: Mapping[str, Any], files: Mapping[str, Path],
-             claim: Mapping[str, Any] | None = None) -> str:
+             claim: Mapping[str, Any] | None = None,
+             design: Mapping[str, Any] | None = None) -> str:
     """Hash of the effective scenario with every named file replaced by its content's hash
-    (and of the claimed certificate's settings, which change the metrics)."""
+    (and of the claimed certificate's settings, which change the metrics, and of the design
+    constraints of a designed cell)."""
     s = copy_data(scenario)
     for k, p in files.items():
         set_dotted(s, k, "sha256:" + _file_digest(p))
-    payload = {"scenario": s, "claim": claim}
+    payload: dict[str, Any] = {"scenario": s, "claim": claim}
+    if design is not None:  # only then: the keys of undesigned cells stay what they were
+        payload["design"] = dict(design)
     blob = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -172,6 +179,16 @@ def _read_base(spec: SweepSpec) -> dict[str, Any]:
     return base
 
 
+def _put(data: dict[str, Any], design: dict[str, Any] | None, key: str,
+         value: Any) -> dict[str, Any] | None:
+    """Set a dotted key: a scenario key in ``data``, a ``design.`` key in the constraints
+    (which it creates); returns the constraints."""
+    if is_design_key(key):
+        return {**(design or {}), key.removeprefix(DESIGN_PREFIX): value}
+    set_dotted(data, key, value)
+    return design
+
+
 def expand(spec: SweepSpec) -> list[Cell]:
     """Every cell of the spec, in order: variants x grid x scales x seeds."""
     base = _read_base(spec)
@@ -191,19 +208,20 @@ def expand(spec: SweepSpec) -> list[Cell]:
             variants, itertools.product(*(a.values for a in grid)),
             itertools.product(*(a.values for a in scales)), seeds):
         data = copy_data(base)
+        design: dict[str, Any] | None = dict(spec.design) if spec.design else None
         for k, v in spec.set.items():
-            set_dotted(data, k, v)
+            design = _put(data, design, k, v)
         params: dict[str, Any] = {}
         label: list[str] = [var.name] if var else []
         if var is not None:
             for k in var.unset:
                 unset_dotted(data, k)
             for k, v in var.set.items():
-                set_dotted(data, k, v)
+                design = _put(data, design, k, v)
         for ax, v in zip(grid, gvals, strict=True):
             vs = [v] if len(ax.keys) == 1 else list(v)
             for k, x in zip(ax.keys, vs, strict=True):
-                set_dotted(data, k, x)
+                design = _put(data, design, k, x)
             params[ax.column] = _label_value(v) if isinstance(v, str | list) else v
             label.append(f"{names(ax.keys)}={_label_value(v)}")
         if spec.duration_s is not None:
@@ -228,7 +246,8 @@ def expand(spec: SweepSpec) -> list[Cell]:
             if spec.claim is not None else None
         name = " ".join(label + [f"seed={seed}"])
         cells.append(Cell(len(cells), name, var.name if var else None, params, int(seed), eff,
-                          files, cell_key(eff, files, spec.claim), claim, spec))
+                          files, cell_key(eff, files, spec.claim, design), claim, spec,
+                          design))
     keys = [c.key for c in cells]
     if len(set(keys)) != len(keys):
         dup = next(k for k in keys if keys.count(k) > 1)

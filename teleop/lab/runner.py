@@ -28,6 +28,7 @@ import numpy as np
 from teleop import __version__
 from teleop.errors import ConfigError
 from teleop.lab.cells import Cell, expand
+from teleop.lab.design import run_design
 from teleop.lab.dotted import copy_data, set_dotted, to_toml
 from teleop.lab.metrics import analyse
 from teleop.lab.results import Results, git_state
@@ -48,6 +49,7 @@ def payload_of(cell: Cell) -> dict[str, Any]:
         "claim": cell.claim, "allow_uncertified": spec.allow_uncertified,
         "keep_recording": spec.keep_recordings, "series_rate_hz": spec.series_rate_hz,
         "timeout_s": spec.timeout_s if spec.timeout_s is not None else 120.0 + 20.0 * dur,
+        "design": cell.design,
     }
 
 
@@ -83,6 +85,15 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
                            "git": git_state()}
     try:
         sc = _place_files(payload["scenario"], payload["files"], work)
+        if payload.get("design") is not None:
+            designed, info = run_design(sc, payload["design"], work,
+                                        float(payload["timeout_s"]))
+            out["design"] = info
+            if designed is None:  # infeasible (a result: refused) or the design failed
+                out["status"] = info["status"]
+                out["stderr_tail"] = str(info.get("message") or "")
+                return out
+            sc = designed
         (work / "scenario.toml").write_text(to_toml(sc))
         claim = None
         if payload.get("claim") is not None:
@@ -127,7 +138,7 @@ def run_cell(payload: Mapping[str, Any]) -> dict[str, Any]:
                 out["recording"] = rrd.read_bytes()
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    out["wall_s"] = time.monotonic() - t0
+        out["wall_s"] = time.monotonic() - t0
     return out
 
 

@@ -30,6 +30,11 @@ A SPEC::
     "network" = { delay_max_s = 0.05, model = "constant" }   # a whole table replaces the base's
     unset = ["operator.path"]           # keys removed from the base (optional)
 
+    [design]                            # optional: each cell's gains by `teleop design` from the
+    start_error_max_rad = 0.5           # cell's robot, dbar, bounds and rate with these
+                                        # constraints; "design.drag_max_nms" etc. on a grid axis
+                                        # or in a variant too (design.py)
+
     [claim]                             # optional: judge the error against the certificate of
     "network.delay_max_s" = 0.05        # these settings instead of the cell's own (a claimed dbar)
 
@@ -49,6 +54,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from teleop.errors import ConfigError
+from teleop.lab.design import PREFIX, check_constraint, is_design_key
 
 #: scenario keys that name a file (their content is part of the cell)
 FILE_KEYS = ("network.path", "network.master_to_slave.path", "network.slave_to_master.path",
@@ -77,6 +83,7 @@ class SpecFile(BaseModel):
     cells: dict[str, dict[str, Any]] = {}
     claim: dict[str, Any] | None = None
     report: dict[str, Any] = {}
+    design: dict[str, Any] = {}
 
     @field_validator("seeds")
     @classmethod
@@ -181,6 +188,7 @@ class SweepSpec:
     variants: tuple[Variant, ...]
     claim: dict[str, Any] | None
     report: dict[str, Any] = field(default_factory=dict)
+    design: dict[str, Any] = field(default_factory=dict)  # constraints (design.py)
 
 
 def named_robot(key: str, value: str) -> bool:
@@ -256,6 +264,21 @@ def parse_spec(text: str, path: Path) -> SweepSpec:
             rel_value(keys[0], v, root) if len(keys) == 1 else
             [rel_value(kk, x, root) for kk, x in zip(keys, v, strict=True)] for v in vals)))
     axes += [Axis(_axis_keys(k), tuple(vals), scale=True) for k, vals in f.scale.items()]
+    for k, v in f.design.items():
+        check_constraint(k, v, f"{src}: [design]")
+    for k, v in f.set.items():
+        if is_design_key(k):
+            check_constraint(k.removeprefix(PREFIX), v, f"{src}: [set]")
+    for ax in axes:
+        for i, key in enumerate(ax.keys):
+            if not is_design_key(key):
+                continue
+            if ax.scale:
+                raise ConfigError(f"{src}: [scale] {key}: a design constraint is not scaled "
+                                  "(put its values on a [grid] axis)")
+            for v in ax.values:
+                check_constraint(key.removeprefix(PREFIX), v if len(ax.keys) == 1 else v[i],
+                                 f"{src}: [grid]")
     seen: dict[str, str] = {}
     for ax in axes:
         for key in ax.keys:
@@ -267,6 +290,9 @@ def parse_spec(text: str, path: Path) -> SweepSpec:
     for vname, body in f.cells.items():
         body = dict(body)
         unset = body.pop("unset", [])
+        for key, v in body.items():
+            if is_design_key(key):
+                check_constraint(key.removeprefix(PREFIX), v, f"{src}: [cells.{vname}]")
         variants.append(Variant(vname, _relpaths(body, root), tuple(unset)))
     assert f.seeds is None or isinstance(f.seeds, list)  # the validator made it a list
     return SweepSpec(
@@ -276,7 +302,7 @@ def parse_spec(text: str, path: Path) -> SweepSpec:
         keep_recordings=f.keep_recordings, series_rate_hz=f.series_rate_hz,
         timeout_s=f.timeout_s, set=_relpaths(dict(f.set), root), axes=tuple(axes),
         variants=tuple(variants), claim=dict(f.claim) if f.claim is not None else None,
-        report=dict(f.report))
+        report=dict(f.report), design=dict(f.design))
 
 
 def load_spec(path: str | Path) -> SweepSpec:
