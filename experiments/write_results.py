@@ -556,6 +556,85 @@ def e7(doc: Doc, results: Path) -> None:
 
 # --------------------------------------------------------------------------------------------
 
+def e8(doc: Doc, results: Path) -> None:
+    rep = doc.section(results, "e8_design_tradeoff")
+    doc.p("**Question:** what does a drag the operator can push cost in the radii, how much of "
+          "the certified radius is the proof's slack, and what error does a run reach?")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+    rows = [r for r in _ok(rep.rows) if r.get("bounds.feasible")]
+    per = []
+    for dbar in sorted({num(r.get("dbar_m2s_s")) for r in rows}):
+        dr = sorted((r for r in rows if num(r.get("dbar_m2s_s")) == dbar),
+                    key=lambda r: num(r.get("design.drag_max_nms")))
+        if not dr:
+            continue
+        lo, hi = dr[0], dr[-1]
+        ratio = [num(r.get("bounds.r_A_tight")) / num(r.get("bounds.r_lin")) for r in dr]
+        err = [num(r.get("error.max")) / num(r.get("bounds.r_lin")) for r in dr]
+        per.append(
+            f"dbar = {_g(dbar)} s: from drag {_g(num(lo.get('bounds.drag_nms')))} to "
+            f"{_g(num(hi.get('bounds.drag_nms')))} N m s/rad, r_A_tight falls from "
+            f"{_g(num(lo.get('bounds.r_A_tight')))} to {_g(num(hi.get('bounds.r_A_tight')))} "
+            f"rad and r_lin from {_g(num(lo.get('bounds.r_lin')))} to "
+            f"{_g(num(hi.get('bounds.r_lin')))} rad; r_A_tight / r_lin "
+            f"{_g(min(ratio))}-{_g(max(ratio))}; the worst measured error "
+            f"{_g(num(lo.get('error.max')))} to {_g(num(hi.get('error.max')))} rad "
+            f"({_g(min(err), 2)}-{_g(max(err), 2)} of r_lin)")
+    same = all(math.isclose(num(r.get("bounds.r_A")), num(r.get("bounds.r_A_tight")),
+                            rel_tol=1e-9) for r in rows)
+    over_e = _sum(rows, "violations.tau_e_over_bound_ticks")
+    doc.p("**Measured:**", "; ".join(per) + "." if per else "no certified cell.",
+          "r_A equals r_A_tight in every cell (the designs put P_hat = P, so w = 6/p')."
+          if same and rows else "",
+          f"‖τ_e‖ stayed within its bound of 2 N m in {'every cell' if over_e == 0 else 'all but'}"
+          f"{'' if over_e == 0 else f' {over_e} ticks'}; max ‖τ_e‖ "
+          f"{_g(_max(rows, 'torque.tau_e_max_norm'))} N m.")
+    import numpy as np
+
+    def slope(dr: Sequence[Row], col: str) -> float:  # d log(col) / d log(drag)
+        x = np.log([num(r.get("bounds.drag_nms")) for r in dr])
+        y = np.log([num(r.get(col)) for r in dr])
+        ok = np.isfinite(x) & np.isfinite(y)
+        return float(np.polyfit(x[ok], y[ok], 1)[0]) if ok.sum() >= 2 else math.nan
+
+    dbars = sorted({num(r.get("dbar_m2s_s")) for r in rows})
+    by = {d: [r for r in rows if num(r.get("dbar_m2s_s")) == d] for d in dbars}
+    slopes = "; ".join(f"dbar {_g(d)} s: r_A ∝ drag^{_g(slope(by[d], 'bounds.r_A'), 2)}, "
+                       f"r_lin ∝ drag^{_g(slope(by[d], 'bounds.r_lin'), 2)}, the error ∝ "
+                       f"drag^{_g(slope(by[d], 'error.max'), 2)}" for d in dbars)
+    cost = []
+    if len(dbars) == 2:
+        a = {num(r.get("design.drag_max_nms")): r for r in by[dbars[0]]}
+        b = {num(r.get("design.drag_max_nms")): r for r in by[dbars[1]]}
+        cost = [num(b[k].get("bounds.r_A")) / num(a[k].get("bounds.r_A"))
+                for k in sorted(set(a) & set(b))]
+    doc.p("**Reading.** The drag bound is the design's price list (log-log fits over the "
+          f"certified cells): {slopes}.",
+          f"At equal drag the longer delay bound costs r_A a factor "
+          f"{_g(min(cost), 2)}-{_g(max(cost), 2)} (the delay enters the drag through "
+          "P_hat (d_m + d_s))." if cost else "",
+          "r_lin follows r_A_tight at a nearly constant ratio of about 2 (with |τ_e| = "
+          "2 |τ_h| it is 1.054 times the ratio of equal bounds, `docs/theory.md`): the "
+          "certificate's slack over the frozen linear loop is a constant factor across the "
+          "designs, not one that grows with the gains. The run pushing at the input bound into "
+          "the wall measures the coupling's static stretch, a fraction of r_lin (whose worst "
+          "case is at a resonance with both inputs at their bounds).")
+    doc.table(rep.rows, ["dbar_m2s_s", "design.drag_max_nms", "bounds.drag_nms",
+                         "bounds.r_lin", "bounds.r_A_tight", "bounds.r_A", "error.max",
+                         "error.steady", "torque.tau_e_max_norm", "m.max_speed_rad_s"])
+    doc.figure(rep, "e8_design_tradeoff", {
+        "kind": "line", "x": "design.drag_max_nms", "group": "dbar_m2s_s",
+        "group_format": "dbar {} s",
+        "y": ["bounds.r_A", "bounds.r_A_tight", "bounds.r_lin", "error.max"],
+        "xlabel": "drag bound of the design (N m s/rad)", "ylabel": "[rad]",
+        "title": "The design trade-off: radii and the worst error against the drag bound",
+        "caption": "Each cell a design minimising r_A under the drag bound (x), at dbar = "
+                   "0.02 s and 0.1 s. Theory (dashed): r_A and r_A_tight (equal "
+                   "here, drawn over each other) and r_lin, the frozen linear loop's worst "
+                   "steady error (a lower bound on any valid r_A). Measured (solid): the max "
+                   "error of the run pushing at the input bound into the wall."})
+
+
 def write_results(results: Path, docs: Path) -> Path:
     from teleop import __version__
 
@@ -578,7 +657,8 @@ def write_results(results: Path, docs: Path) -> Path:
           f"printed. teleop {__version__}.")
     sections: list[tuple[str, Callable[[Doc, Path], None]]] = [
         ("e1_confinement", e1), ("e2_decay", e2), ("e3a_omega", e3), ("e4_compare", e4),
-        ("e5_assumptions", e5), ("e6_conservatism", e6), ("e7_blind_spot", e7)]
+        ("e5_assumptions", e5), ("e6_conservatism", e6), ("e7_blind_spot", e7),
+        ("e8_design_tradeoff", e8)]
     codes: dict[str, set[str]] = {}
     for name, fn in sections:
         if not (results / name / "results.json").is_file():

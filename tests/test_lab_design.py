@@ -144,3 +144,29 @@ def test_an_infeasible_design_is_a_refused_cell_with_its_message(tmp_path: Path)
     assert r["status"] == "refused" and "summary" not in r
     assert r["design"]["feasible"] is False and "drag" in r["design"]["binding"]
     assert r["stderr_tail"].startswith("design: infeasible: drag_nms <= 0.01")
+
+
+def test_line_figure_names_its_groups_with_the_group_format(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    """e8's figure: one set of lines per delay bound, named by ``group_format``."""
+    from test_report import synthetic_results
+
+    from teleop.lab import charts, results
+
+    legends: list[list[str]] = []
+    real = charts.finish
+
+    def spy(fig, path, cfg, caption):  # type: ignore[no-untyped-def]
+        legends.append([t.get_text() for t in fig.axes[0].get_legend().get_texts()])
+        return real(fig, path, cfg, caption)
+
+    monkeypatch.setattr(charts, "finish", spy)
+    rep = results.Report(synthetic_results(tmp_path))
+    charts.fig_line(rep, {"x": "scale:controller.omega", "y": ["bounds.r_A", "error.max"],
+                          "group": "dbar_m2s_s", "group_format": "dbar {} s"},
+                    tmp_path / "f.png")
+    assert (tmp_path / "f.png").is_file()
+    (names,) = legends
+    for g in ("0.05", "0.1"):
+        assert f"r_A [rad] (dbar {g} s)" in names and f"max ‖e‖ [rad] (dbar {g} s)" in names

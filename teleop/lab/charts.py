@@ -145,6 +145,7 @@ def fig_line(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:
     rows = rep.select(cfg.get("cells"))
     groups: dict[str, list[dict[str, Any]]] = {}
     gcol = cfg.get("group")
+    gfmt = str(cfg.get("group_format", "{}"))  # how a group's value reads in the legend
     for r in rows:
         groups.setdefault(str(r.get(gcol)) if gcol else "", []).append(r)
     fig, ax = plt.subplots(figsize=(8.5, 4.8))
@@ -160,7 +161,7 @@ def fig_line(rep: Report, cfg: Mapping[str, Any], path: Path) -> str:
             y = np.array([num(r.get(yc)) if r.get("status") in FINISHED or yc.startswith("bounds.")
                           else math.nan for r in grows])
             theory = yc.startswith("bounds.") or yc.startswith("m.claim.r")
-            lab = label_of(yc) + (f" ({g})" if g else "")
+            lab = label_of(yc) + (f" ({gfmt.format(g)})" if g else "")
             st = styles.get(yc, {})
             if theory:
                 ax.plot(x, y, ls=st.get("ls", dashes[nth % len(dashes)]), color=cols[ci],

@@ -22,6 +22,8 @@ caption``. What ``teleop report`` draws is the ``[report]`` table of the sweep S
     kind = "line"                     # columns against one parameter (theory lines, measured)
     x = "scale:controller.omega"
     y = ["bounds.r_A", "error.steady"]
+    group = "dbar_m2s_s"              # optional: one set of lines per value of this column,
+    group_format = "dbar {} s"        #   named so in the legend
     [[report.figures]]
     kind = "decay"                    # V after release against e^{-kappa t}; fitted rates
     [[report.figures]]
