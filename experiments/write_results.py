@@ -582,13 +582,22 @@ def e8(doc: Doc, results: Path) -> None:
             f"({_g(min(err), 2)}-{_g(max(err), 2)} of r_lin)")
     same = all(math.isclose(num(r.get("bounds.r_A")), num(r.get("bounds.r_A_tight")),
                             rel_tol=1e-9) for r in rows)
-    over_e = _sum(rows, "violations.tau_e_over_bound_ticks")
+    over = sorted((r for r in rows if num(r.get("violations.tau_e_over_bound_ticks")) > 0),
+                  key=lambda r: (num(r.get("dbar_m2s_s")), num(r.get("design.drag_max_nms"))))
+    tight = _sum(rows, "violations.envelope_tight_ticks")
     doc.p("**Measured:**", "; ".join(per) + "." if per else "no certified cell.",
           "r_A equals r_A_tight in every cell (the designs put P_hat = P, so w = 6/p')."
           if same and rows else "",
-          f"‖τ_e‖ stayed within its bound of 2 N m in {'every cell' if over_e == 0 else 'all but'}"
-          f"{'' if over_e == 0 else f' {over_e} ticks'}; max ‖τ_e‖ "
-          f"{_g(_max(rows, 'torque.tau_e_max_norm'))} N m.")
+          f"No cell had a tick over the tight envelope ({tight} in all)." if tight == 0 else
+          f"{tight} ticks over the tight envelope in all.",
+          ("‖τ_e‖ stayed within its bound of 2 N m in every cell." if not over else
+           "‖τ_e‖ broke its bound of 2 N m (a premise, not a bound) only in the softest "
+           "designs: "
+           + ", ".join(f"dbar {_g(num(r.get('dbar_m2s_s')))} s drag "
+                       f"{_g(num(r.get('design.drag_max_nms')))} "
+                       f"({_g(num(r.get('torque.tau_e_max_norm')))} N m, "
+                       f"{fmt(r.get('violations.tau_e_over_bound_ticks'))} ticks)"
+                       for r in over) + "."))
     import numpy as np
 
     def slope(dr: Sequence[Row], col: str) -> float:  # d log(col) / d log(drag)
@@ -608,17 +617,21 @@ def e8(doc: Doc, results: Path) -> None:
         b = {num(r.get("design.drag_max_nms")): r for r in by[dbars[1]]}
         cost = [num(b[k].get("bounds.r_A")) / num(a[k].get("bounds.r_A"))
                 for k in sorted(set(a) & set(b))]
+    ratios = [num(r.get("bounds.r_A_tight")) / num(r.get("bounds.r_lin")) for r in rows]
+    ratios = [x for x in ratios if math.isfinite(x)] or [math.nan]
     doc.p("**Reading.** The drag bound is the design's price list (log-log fits over the "
           f"certified cells): {slopes}.",
           f"At equal drag the longer delay bound costs r_A a factor "
           f"{_g(min(cost), 2)}-{_g(max(cost), 2)} (the delay enters the drag through "
           "P_hat (d_m + d_s))." if cost else "",
-          "r_lin follows r_A_tight at a nearly constant ratio of about 2 (with |τ_e| = "
-          "2 |τ_h| it is 1.054 times the ratio of equal bounds, `docs/theory.md`): the "
-          "certificate's slack over the frozen linear loop is a constant factor across the "
-          "designs, not one that grows with the gains. The run pushing at the input bound into "
-          "the wall measures the coupling's static stretch, a fraction of r_lin (whose worst "
-          "case is at a resonance with both inputs at their bounds).")
+          f"r_A_tight / r_lin stays within {_g(min(ratios), 3)}-{_g(max(ratios), 3)} over "
+          "four decades of r_A (about 2 for the soft designs; with |τ_e| = 2 |τ_h| the ratio is "
+          "1.054 times that of equal bounds, `docs/theory.md`), and falls towards the stiffest "
+          "designs at the longer delay: the certificate's slack over the frozen linear loop is "
+          "a bounded factor across the designs, not one that grows with the gains. The run "
+          "pushing at the input bound into the wall measures the coupling's static stretch, a "
+          "fraction of r_lin (whose worst case is at a resonance with both inputs at their "
+          "bounds), and a smaller fraction for the softer designs.")
     doc.table(rep.rows, ["dbar_m2s_s", "design.drag_max_nms", "bounds.drag_nms",
                          "bounds.r_lin", "bounds.r_A_tight", "bounds.r_A", "error.max",
                          "error.steady", "torque.tau_e_max_norm", "m.max_speed_rad_s"])
