@@ -118,10 +118,18 @@ def test_cli_drag_max(capsys: pytest.CaptureFixture[str]) -> None:
     d = json.loads(capsys.readouterr().out)
     assert d["certificate"]["drag_nms"] <= 10 * (1 + 1e-9)
     assert d["drag_max_nms"] == 10.0
-    # a drag below what any certified design has: exit 1 naming the drag
-    assert main([*args, "--drag-max", "0.5"]) == 1
+    # a drag below what any certified design has (the floor is ~0.092 here): exit 1 naming
+    # the drag and the floor
+    assert main([*args, "--drag-max", "0.02"]) == 1
     d = json.loads(capsys.readouterr().out)
     assert d["binding"] == ["drag"] and "drag_nms" in d["message"]
+    floor = float(d["message"].rsplit(" is ", 1)[1].split()[0])
+    assert 0.02 < floor < 1.0
+    # just above the floor the feasible set is a sliver the r_A search alone missed: the
+    # least-drag design is the answer there, certified
+    assert main([*args, "--drag-max", f"{floor * 1.05:.6g}"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["feasible"] and d["certificate"]["drag_nms"] <= floor * 1.05 * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("value", ["0", "-3", "nan", "inf"])

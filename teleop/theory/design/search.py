@@ -252,7 +252,13 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int, explain: bool = Tr
         return Design(False, spec, {}, math.nan, math.inf, rx, ["speed"],
                       "infeasible: no design meets the speed bound with the other conditions")
     if w is None:
-        least = min_drag(spec, seed=seed)
+        least, w_least = _min_drag_point(spec, seed=seed)
+        if w_least is not None and spec.drag_max_nms is not None \
+                and least <= spec.drag_max_nms and float(np.min(ev(w_least)[1])) >= -1e-10:
+            # a limit just above the floor leaves a sliver the r_A search can miss; the
+            # least-drag design meets every condition, so it is the answer there
+            w = w_least
+    if w is None:
         if not math.isfinite(least):  # the others fail without the drag: name them
             binding, msg = _explain_infeasible(replace(spec, drag_max_nms=None), rx)
             return Design(False, spec, {}, math.nan, math.inf, rx, binding, msg)
@@ -281,10 +287,15 @@ def _design_drag(spec: DesignSpec, rx: Relaxation, seed: int, explain: bool = Tr
 def min_drag(spec: DesignSpec, *, seed: int = 0) -> float:
     """The least drag_nms over designs meeting every condition but the drag limit (inf if
     there is none): the floor that an infeasible ``drag_max_nms`` is reported against."""
+    return _min_drag_point(spec, seed=seed)[0]
+
+
+def _min_drag_point(spec: DesignSpec, *, seed: int = 0) -> tuple[float, Arr | None]:
+    """``min_drag`` and the search variables of the design reaching it (None if none)."""
     free = replace(spec, drag_max_nms=None, require_speed_ok=False)
     rx = relaxation(free, seed=seed)
     if not rx.feasible:
-        return math.inf
+        return math.inf, None
     bounds = _free_bounds(free, rx)
 
     def ev(w: Arr) -> tuple[Arr, Arr]:
@@ -295,7 +306,7 @@ def min_drag(spec: DesignSpec, *, seed: int = 0) -> float:
         return np.asarray(obj, float), _free_eval(free, w)[1]
 
     w = _de_slsqp(ev, bounds, seed)
-    return math.inf if w is None else math.exp(float(ev(w)[0]))
+    return (math.inf, None) if w is None else (math.exp(float(ev(w)[0])), w)
 
 
 def _check_spec(spec: DesignSpec) -> None:
