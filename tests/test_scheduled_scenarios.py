@@ -1,6 +1,7 @@
-"""The shipped inertia-scheduled iiwa and panda scenarios (issue 12): certified, the Goal's comparison with
-the paper's scalar gains designed under the same constraints, and a three-process lockstep run
-(real PyBullet, Zenoh, Rerun) with no tick over its envelope or its V bound."""
+"""The shipped inertia-scheduled iiwa and panda scenarios (issue 12): certified, the Goal's
+comparison with the paper's scalar gains designed under the same constraints, and a
+three-process lockstep run (real PyBullet, Zenoh, Rerun) with no tick over its envelope or its
+V bound."""
 
 from __future__ import annotations
 
