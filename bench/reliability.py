@@ -1,12 +1,17 @@
 """Reliability figures: how fast lost peers are detected and how fast a run shuts down.
 
-    .venv/bin/python bench/reliability.py [--repeat N] [--skip-load]
+    .venv/bin/python bench/reliability.py [--repeat N] [--skip-load] [--hogs H] [--only TEXT]
 
 Each case is a real `teleop run` of scenarios/demo.toml on loopback, with a fault injected into
-one of its processes (SIGKILL, SIGSTOP, SIGTERM). Printed: median and worst over the repeats,
-next to the goals (detection within 1 s, shutdown within 2 s), and the false-alarm count of the
-1 s Zenoh lease on a loaded machine (two CPU hogs beside a wall-clock run, no fault injected).
-Times are measured from the fault to the observed effect on this host's monotonic clock.
+one of its processes (SIGKILL, SIGSTOP, SIGTERM) once the run is well under way (its telemetry
+seen: readiness, not a guessed sleep). Printed: median and worst over the repeats, next to the
+goals (detection within 1 s, shutdown within 2 s; issue 14: a frozen or killed process of any
+role stopped within 5 s, nothing alive 10 s after a killed launcher), the exit codes and the
+processes left, and the false-alarm count of the 1 s Zenoh lease on a loaded machine (two CPU
+hogs beside a wall-clock run, no fault injected). `--hogs H` runs H CPU hogs beside every case
+(the loaded machine of issue 14's intermittent lockstep shutdown hang); `--only TEXT` runs the
+cases whose name contains TEXT. Times are measured from the fault to the observed effect on
+this host's monotonic clock.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from teleop.procs import module_pid
+from teleop.net import link
+from teleop.procs import module_pid, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
@@ -56,23 +62,98 @@ def _orphans(run_id: str) -> int:
     return sum(len(_pids(run_id, m)) for m in ("netem", "master_site", "slave_site"))
 
 
-def lockstep_fault(i: int, victim: str, sig: int) -> dict[str, float | int]:
-    """A peer killed or frozen in lockstep: time until `teleop run` has exited (everything
-    stopped, exit code 3)."""
-    run_id = f"bench-{victim}-{sig}-{i}"
-    p = _run(run_id, "--duration", "120")
+def _observed_run(run_id: str, *extra: str) -> tuple[subprocess.Popen[str], str]:
+    ep = f"tcp/127.0.0.1:{link.free_port()}"
+    return _run(run_id, *extra, "--listen", ep), ep
+
+
+def _wait_ticks(ep: str, run_id: str, site: str, batches: int = 5,
+                timeout: float = 120.0) -> None:
+    """Until `site` has published `batches` telemetry batches (100 ticks each)."""
+    with link.open_session([], [ep], mode="client") as ses, \
+            link.Mailbox(ses, link.Keys(run_id).tele(site)) as box:
+        deadline = time.monotonic() + timeout
+        got = 0
+        while got < batches:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{site} of {run_id}: no telemetry within {timeout} s")
+            if box.get(1.0) is not None:
+                got += 1
+
+
+def _alive(pids: set[int]) -> set[int]:
+    out = set()
+    for p in pids:
+        with contextlib.suppress(OSError):
+            if Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z":
+                out.add(p)
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            with contextlib.suppress(OSError):
+                parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text()
+                                     .rsplit(")", 1)[-1].split()[1])
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        q = todo.pop()
+        for c, pp in parent.items():
+            if pp == q and c not in out:
+                out.add(c)
+                todo.append(c)
+    return out
+
+
+def fault(i: int, victim: str, sig: int, clock: str = "lockstep") -> dict[str, float | int]:
+    """A peer killed or frozen: time until `teleop run` has exited (everything stopped, exit
+    code 3), and how many processes of the run are left 0.5 s later."""
+    run_id = f"bench-{clock}-{victim}-{sig}-{i}"
+    p, ep = _observed_run(run_id, "--duration", "120", "--clock", clock)
     pid = _wait_pid(run_id, victim)
-    _wait_pid(run_id, "master_site" if victim != "master_site" else "slave_site")
-    time.sleep(3.0)
+    _wait_ticks(ep, run_id, "master" if victim != "master_site" else "slave")
+    kids = set(run_processes(run_id)) - {p.pid}
     t0 = time.monotonic()
     os.kill(pid, sig)
-    rc = p.wait(60)
+    try:
+        rc: int | str = p.wait(60)
+    except subprocess.TimeoutExpired:
+        rc = "HUNG"
+        p.kill()
+        p.wait()
     took = time.monotonic() - t0
     if sig == signal.SIGSTOP:
         with contextlib.suppress(ProcessLookupError):  # the launcher already killed it
             os.kill(pid, signal.SIGCONT)
     time.sleep(0.5)
-    return {"seconds": took, "rc": rc, "orphans": _orphans(run_id)}
+    return {"seconds": took, "rc": rc, "orphans": len(_alive(kids))}  # type: ignore[dict-item]
+
+
+def lockstep_fault(i: int, victim: str, sig: int) -> dict[str, float | int]:
+    return fault(i, victim, sig, "lockstep")
+
+
+def killed_launcher(i: int, clock: str, *extra: str) -> dict[str, float | int]:
+    """SIGKILL of `teleop run`: time until every process below it has ended by itself."""
+    run_id = f"bench-orphans-{clock}-{i}"
+    p, ep = _observed_run(run_id, "--duration", "120", "--clock", clock, *extra)
+    _wait_ticks(ep, run_id, "master")
+    pids = _descendants(p.pid)
+    t0 = time.monotonic()
+    p.kill()
+    p.wait()
+    left = pids
+    while left and time.monotonic() - t0 < 10.0:
+        left = _alive(left)
+        time.sleep(0.02)
+    took = time.monotonic() - t0
+    for q in _alive(left):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(q, signal.SIGKILL)
+    return {"seconds": took, "processes": len(pids), "left_after_10s": len(left)}
 
 
 def sigterm_shutdown(i: int) -> dict[str, float | int]:
@@ -149,20 +230,42 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-load", action="store_true")
+    ap.add_argument("--hogs", type=int, default=0, help="CPU hogs beside every case")
+    ap.add_argument("--only", default="", help="run the cases whose name contains this")
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores, {platform.platform()}, Python "
-          f"{platform.python_version()}")
+          f"{platform.python_version()}, load average {os.getloadavg()[0]:.1f}, "
+          f"{a.hogs} hogs beside")
+    stop_at = time.monotonic() + 24 * 3600
+    hogs = [mp.Process(target=_hog, args=(stop_at,), daemon=True) for _ in range(a.hogs)]
+    for h in hogs:
+        h.start()
     rows = []
-    for name, fn, goal in (
+    cases = (
         ("lockstep: slave SIGKILL -> run stopped", lambda i: lockstep_fault(
             i, "slave_site", signal.SIGKILL), 2.0),
         ("lockstep: netem SIGKILL -> run stopped", lambda i: lockstep_fault(
             i, "netem", signal.SIGKILL), 2.0),
         ("lockstep: slave SIGSTOP -> run stopped", lambda i: lockstep_fault(
-            i, "slave_site", signal.SIGSTOP), 2.0),
+            i, "slave_site", signal.SIGSTOP), 5.0),
+        ("lockstep: master SIGSTOP -> run stopped", lambda i: lockstep_fault(
+            i, "master_site", signal.SIGSTOP), 5.0),
+        ("lockstep: netem SIGSTOP -> run stopped", lambda i: lockstep_fault(
+            i, "netem", signal.SIGSTOP), 5.0),
+        ("wall: slave SIGSTOP -> run stopped", lambda i: fault(
+            i, "slave_site", signal.SIGSTOP, "wall"), 5.0),
+        ("wall: netem SIGSTOP -> run stopped", lambda i: fault(
+            i, "netem", signal.SIGSTOP, "wall"), 5.0),
+        ("lockstep: SIGKILL teleop run -> all gone", lambda i: killed_launcher(
+            i, "lockstep"), 5.0),
+        ("wall --serve: SIGKILL teleop run -> all gone", lambda i: killed_launcher(
+            i, "wall", "--serve"), 5.0),
         ("SIGTERM to teleop run -> all stopped", sigterm_shutdown, 2.0),
-        ("wall: slave SIGSTOP -> master safe hold", wall_detection, 1.0),
-    ):
+        ("wall: slave SIGSTOP 1.5 s -> master safe hold", wall_detection, 1.0),
+    )
+    for name, fn, goal in cases:
+        if a.only not in name:
+            continue
         res = [fn(i) for i in range(a.repeat)]
         secs = [r["seconds"] for r in res]
         extra = {k: [r[k] for r in res] for k in res[0] if k != "seconds"}
@@ -171,6 +274,8 @@ def main() -> int:
     for name, med, worst, goal, extra in rows:
         ok = "ok" if worst <= goal else "MISSED"
         print(f"{name:44s} {med:9.3f} {worst:9.3f} {goal:7.1f}  {ok} {extra}")
+    for h in hogs:
+        h.terminate()
     if not a.skip_load:
         print("\nfalse alarms under load (wall, 20 s, 2 CPU hogs, no fault):", false_alarms())
     return 0

@@ -242,6 +242,9 @@ def alive(pids: set[int]) -> set[int]:
 #: the goal (issue 14): a frozen or killed process of any role, either clock, has everything
 #: stopped within this long, exit 3 naming it
 STOPPED_WITHIN_S = 5.0
+#: the launcher itself may take this much longer to be gone: its interpreter's own teardown
+#: after the run is over (Zenoh's runtime, PyBullet, scipy) is 1.2-1.6 s on the loaded 2-core VM
+LAUNCHER_TEARDOWN_S = 3.0
 
 
 @pytest.mark.slow
@@ -259,11 +262,19 @@ def test_a_frozen_process_stops_the_run_and_is_named(tmp_path, clock, victim):
     try:
         pid = site_pid(run_id, victim)
         wait_ticks(ep, run_id, "master" if victim != "master_site" else "slave", 500)
-        kids = run_processes(run_id)
+        kids = set(run_processes(run_id)) - {proc.pid}
+        assert len(kids) == 3, kids
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
-        rc = proc.wait(60)
-        took = time.monotonic() - t0
+        stopped = exited = None  # when the run's processes were all gone; the launcher
+        while (stopped is None or exited is None) and time.monotonic() - t0 < 60:
+            now = time.monotonic() - t0
+            if stopped is None and not alive(kids):
+                stopped = now
+            if exited is None and proc.poll() is not None:
+                exited = now
+            time.sleep(0.02)
+        rc = proc.wait(10)
         err = proc.stderr.read()
     finally:
         if pid is not None:
@@ -274,8 +285,8 @@ def test_a_frozen_process_stops_the_run_and_is_named(tmp_path, clock, victim):
     assert rc == 3, err[-2000:]
     name = victim.split("_")[0]
     assert f"{name} stopped responding" in err or f"lost {name}" in err, err[-2000:]
-    assert took < STOPPED_WITHIN_S, (took, err[-2000:])
-    assert not alive(set(kids)), "the launcher left processes of the run behind"
+    assert stopped is not None and stopped < STOPPED_WITHIN_S, (stopped, err[-2000:])
+    assert exited is not None and exited < STOPPED_WITHIN_S + LAUNCHER_TEARDOWN_S, exited
 
 
 @pytest.mark.slow

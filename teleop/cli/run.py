@@ -36,6 +36,8 @@ from teleop.lifecycle import (
 
 CHILD_READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.5
+#: a run that lost a process has no summary to wait for: the others get this long
+LOST_STOP_GRACE_S = 0.5
 #: the launcher's own Zenoh session: the children's link lease (flags, link.session_config), so
 #: that it, too, sees a frozen middleman (the router) go within about a second
 LAUNCHER_LEASE_MS = 1000
@@ -191,6 +193,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         with open_session([], [listen], mode="client", lease_ms=LAUNCHER_LEASE_MS) as ses:
             col = Collector(ses, run_id, token, plan, recorder=rec)
             finished = False
+            status = EXIT_PEER
             try:
                 for role in ("master", "slave"):
                     children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
@@ -205,7 +208,8 @@ def cmd_run(a: argparse.Namespace) -> int:
                     # the children first: a frozen middleman is the Zenoh router, and closing
                     # our subscriptions and session against it blocks until it is gone
                     # (issue 14: `teleop run` hung until the middleman was continued)
-                    stop_children(children)
+                    stop_children(children, LOST_STOP_GRACE_S if status == EXIT_PEER
+                                  else STOP_GRACE_S)
                 col.close()
         wall = time.monotonic() - t_start
         summary = col.summary(wall_time_s=wall)
