@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import synthetic
 from helpers import ROOT, teleop
-from recorded import demo_plan
+from recorded import OVERRIDES, demo_plan
 
 from teleop.cli.console import verdict
 from teleop.cli.run import run_exit_code
@@ -21,13 +21,17 @@ from teleop.observe.summary import build_summary, summarize
 from teleop.observe.telemetry import JointView
 from teleop.observe.verdict import certificate_failed, certified_bound_broken
 from teleop.plan import Plan, make_plan
-from teleop.scenario import load_scenario
+from teleop.scenario import load_scenario, parse_scenario
 from teleop.site.loop import run_single
 
 
 @pytest.fixture(scope="module")
 def plan() -> Plan:
-    return demo_plan()  # didi, Theorem 2, certified, its sampled verdict conditional on speed
+    # didi, Theorem 2, certified, its sampled verdict conditional on speed; hand-picked gains
+    # with P_hat != P, so that the tight envelope lies strictly inside the loose one (the
+    # designed demo has P_hat = P: w_tight = 6/p', the two envelopes equal)
+    hand = ROOT / "tests" / "scenarios" / "planar2_hand_gains.toml"
+    return make_plan(parse_scenario(hand.read_text(), overrides=dict(OVERRIDES), path=hand))
 
 
 def _err_view(N: int, e: np.ndarray) -> object:
