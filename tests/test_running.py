@@ -86,3 +86,19 @@ def test_middleman_stats_body_unchanged_in_form() -> None:
     assert body["delay_s"] == {"n": 3, "min": 0.01, "mean": math.fsum([0.01, 0.02, 0.03]) / 3,
                                "p50": 0.02, "p99": 0.03, "p999": 0.03, "max": 0.03}
     assert body["lateness_s"] == {"n": 0}
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_exact_sum_of_an_array_with_non_finite_values_is_numpys() -> None:
+    """A diverged state's squared error is inf or NaN: the array path keeps numpy's answer
+    (and casts no non-finite mantissa to an integer)."""
+    for xs in ([1.0, math.inf, 2.0], [1.0, -math.inf], [math.nan, 3.0], [math.inf, -math.inf]):
+        s = ExactSum()
+        s.add_all(np.array(xs))
+        with np.errstate(invalid="ignore"):
+            want = float(np.sum(xs))
+        got = s.value()
+        assert (math.isnan(got) and math.isnan(want)) or got == want
+    s = ExactSum()
+    s.add_all(np.array([0.1, 0.2, 0.3]))
+    assert s.value() == math.fsum([0.1, 0.2, 0.3])
