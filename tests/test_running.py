@@ -86,3 +86,12 @@ def test_middleman_stats_body_unchanged_in_form() -> None:
     assert body["delay_s"] == {"n": 3, "min": 0.01, "mean": math.fsum([0.01, 0.02, 0.03]) / 3,
                                "p50": 0.02, "p99": 0.03, "p999": 0.03, "max": 0.03}
     assert body["lateness_s"] == {"n": 0}
+
+
+def test_exact_sum_of_non_finite_values_is_numpys() -> None:
+    for xs in ([1.0, math.inf], [1.0, math.nan, 2.0], [math.inf, -math.inf]):
+        s = ExactSum()
+        s.add_all(np.array(xs))
+        with np.errstate(invalid="ignore"):
+            exact = float(np.sum(xs))
+        assert s.value() == exact or (math.isnan(s.value()) and math.isnan(exact)), xs

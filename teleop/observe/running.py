@@ -59,7 +59,8 @@ class ExactSum:
         self.inf = 0.0  # the sum of the infinite values (inf, -inf or NaN: numpy's sum)
 
     def add_inf(self, xs: npt.NDArray[np.float64]) -> None:
-        self.inf = float(self.inf + np.sum(xs))
+        with np.errstate(invalid="ignore"):  # inf - inf is NaN, as numpy's sum says
+            self.inf = float(self.inf + np.sum(xs))
 
     def add(self, x: float) -> None:
         if not math.isfinite(x):
@@ -70,6 +71,10 @@ class ExactSum:
 
     def add_all(self, xs: Iterable[float] | npt.NDArray[np.float64]) -> None:
         a = np.asarray(xs if isinstance(xs, np.ndarray) else list(xs), dtype=np.float64).ravel()
+        fin = np.isfinite(a)
+        if not fin.all():  # inf or NaN: the sum is numpy's (inf, -inf or NaN), as it was
+            self.add_inf(a[~fin])
+            a = a[fin]
         for i in range(0, len(a), self._CHUNK):
             m, e = np.frexp(a[i:i + self._CHUNK])
             mi = (m * 9007199254740992.0).astype(np.int64)
