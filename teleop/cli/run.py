@@ -215,6 +215,9 @@ def cmd_run(a: argparse.Namespace) -> int:
                     # (issue 14: `teleop run` hung until the middleman was continued)
                     stop_children(children, LOST_STOP_GRACE_S if status == EXIT_PEER
                                   else STOP_GRACE_S)
+                    # what arrived and was not read yet (an observer behind a loaded run) goes
+                    # to the recording too: draining the local queues needs no router
+                    col.poll()
                 col.close()
         wall = time.monotonic() - t_start
         summary = col.summary(wall_time_s=wall)
