@@ -177,9 +177,7 @@ def _urdf_for_scenario(spec: str) -> str:
 
 def cmd_design(a: argparse.Namespace) -> int:
     from teleop.cli.certify import certificate_report, print_certificate
-    from teleop.plan import make_plan
     from teleop.robot.constants import constants_for
-    from teleop.scenario import parse_scenario
     from teleop.theory.design import DesignSpec, min_rate_for
 
     _check_args(a)
@@ -237,18 +235,9 @@ def cmd_design(a: argparse.Namespace) -> int:
 
     text = scenario_text(d, urdf)
     path = Path(a.out) if a.out else None
-    plan = make_plan(parse_scenario(text, source=str(path or "designed scenario"), path=path),
-                     constants={"master": k, "slave": k})
+    plan = _certified_plan(text, path, k)
     cert = plan.cert
     report = certificate_report(plan)
-    if not (cert.feasible and cert.sampled_ok):  # the closed forms and certify disagree
-        raise TeleopError("internal: the designed gains do not pass the certificate "
-                          f"(feasible {cert.feasible}, sampled {cert.sampled_ok})")
-    if path is not None:
-        try:
-            path.write_text(text)
-        except OSError as e:
-            raise ConfigError(f"--out {path}: cannot write: {e}") from None
     out.update({
         "r_A": cert.r_A, "r_I": cert.r_I, "kappa": cert.kappa, "delta": cert.delta,
         "omega": cert.omega, "p_prime": cert.p_prime, "V0": cert.V0, "tau2": cert.tau2,
@@ -283,6 +272,26 @@ def cmd_design(a: argparse.Namespace) -> int:
         print(f"scenario written to {path}")
     return 0
 
+
+
+def _certified_plan(text: str, path: Path | None, k: Any) -> Any:
+    """The designed scenario's plan, certified exactly as ``teleop certify`` computes it (the
+    design's closed forms and the certificate must agree), written to ``path`` if given."""
+    from teleop.plan import make_plan
+    from teleop.scenario import parse_scenario
+
+    plan = make_plan(parse_scenario(text, source=str(path or "designed scenario"), path=path),
+                     constants={"master": k, "slave": k})
+    cert = plan.cert
+    if not (cert.feasible and cert.sampled_ok):
+        raise TeleopError("internal: the designed gains do not pass the certificate "
+                          f"(feasible {cert.feasible}, sampled {cert.sampled_ok})")
+    if path is not None:
+        try:
+            path.write_text(text)
+        except OSError as e:
+            raise ConfigError(f"--out {path}: cannot write: {e}") from None
+    return plan
 
 def _design_with_speed(spec: DesignSpec, seed: int) -> tuple[Design, str | None]:
     """The design with speed_ok as a constraint, jointly with the others, where it can be met;
@@ -367,8 +376,6 @@ def _cmd_design_scheduled(a: argparse.Namespace, urdf: str, robot_name: str, n: 
     """``teleop design --gain-schedule inertia``: the search of ``design.scheduled``, then the
     scenario's certificate, exactly as ``teleop certify`` computes it."""
     from teleop.cli.certify import certificate_report, print_certificate
-    from teleop.plan import make_plan
-    from teleop.scenario import parse_scenario
     from teleop.theory.design import DesignSpec
     from teleop.theory.design.scheduled import design_scheduled
 
@@ -398,17 +405,8 @@ def _cmd_design_scheduled(a: argparse.Namespace, urdf: str, robot_name: str, n: 
         return 1
     text = scheduled_scenario_text(d, urdf)
     path = Path(a.out) if a.out else None
-    plan = make_plan(parse_scenario(text, source=str(path or "designed scenario"), path=path),
-                     constants={"master": k, "slave": k})
+    plan = _certified_plan(text, path, k)
     cert = plan.cert
-    if not (cert.feasible and cert.sampled_ok):
-        raise TeleopError("internal: the designed gains do not pass the certificate "
-                          f"(feasible {cert.feasible}, sampled {cert.sampled_ok})")
-    if path is not None:
-        try:
-            path.write_text(text)
-        except OSError as e:
-            raise ConfigError(f"--out {path}: cannot write: {e}") from None
     if not cert.speed_ok:
         out["notes"].append(
             "the speed bound V implies exceeds qdot_max: the sampled verdict is conditional "
