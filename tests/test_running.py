@@ -102,3 +102,12 @@ def test_exact_sum_of_an_array_with_non_finite_values_is_numpys() -> None:
     s = ExactSum()
     s.add_all(np.array([0.1, 0.2, 0.3]))
     assert s.value() == math.fsum([0.1, 0.2, 0.3])
+
+
+def test_exact_sum_past_the_largest_float_is_inf() -> None:
+    s = ExactSum()
+    s.add_all(np.array([1e308, 1e308]))
+    assert s.value() == math.inf
+    s = ExactSum()
+    s.add_all(np.array([-1e308, -1e308]))
+    assert s.value() == -math.inf

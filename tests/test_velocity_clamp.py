@@ -97,7 +97,9 @@ def test_a_diverging_lockstep_run_is_a_stop_both_sites_make(tmp_path: Path) -> N
     plan = make_plan(load_scenario(RUNAWAY, {}))
     view = run_single(plan).view
     top = {s: np.abs(getattr(view, s)["qd"]).max(axis=1) for s in ("master", "slave")}
-    first = {s: int(np.argmax(top[s] >= MAX_JOINT_VELOCITY_RAD_S)) for s in top}
+    # the in-process run stops there too: a site that did not reach the clamp has no entry
+    first = {s: int(np.argmax(top[s] >= MAX_JOINT_VELOCITY_RAD_S)) for s in top
+             if bool(np.any(top[s] >= MAX_JOINT_VELOCITY_RAD_S))}
     out = tmp_path / "s.json"
     rrd = tmp_path / "run.rrd"
     p = teleop("run", str(RUNAWAY), "--duration", "2", "--quiet", "--summary-json", str(out),
@@ -123,3 +125,26 @@ def test_a_diverging_lockstep_run_is_a_stop_both_sites_make(tmp_path: Path) -> N
     again = summarize_recording(read_recording(rrd))
     assert again["divergence"] == d and again["telemetry_missing_ticks"] == 0
     assert again["certified_bound_broken"] is True
+
+
+def test_the_in_process_engine_stops_a_diverging_run_as_the_processes_do(tmp_path: Path) -> None:
+    """`teleop run --engine inproc` of the runaway: both sites end after the diverging tick,
+    the summary says diverged (which site, which tick), the bound broken, exit 0 by
+    run_exit_code with the console's line; no tick after it ran."""
+    plan = make_plan(load_scenario(RUNAWAY, {}))
+    res = run_single(plan)
+    assert res.view is not None
+    n = len(res.view.t)
+    top = np.maximum(np.abs(res.view.master["qd"]).max(axis=1),
+                     np.abs(res.view.slave["qd"]).max(axis=1))
+    assert n == int(np.argmax(top >= MAX_JOINT_VELOCITY_RAD_S)) + 1  # the last tick diverged
+    out = tmp_path / "s.json"
+    p = teleop("run", str(RUNAWAY), "--engine", "inproc", "--duration", "2", "--quiet",
+               "--summary-json", str(out), check=False, timeout=180)
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(out.read_text())
+    assert s["diverged"] is True and "velocity clamp" in s["divergence"]["reason"]
+    d = s["divergence"]["tick"]
+    assert s["ticks"] == d + 1 and s["complete"] and s["telemetry_missing_ticks"] == 0
+    assert s["certified_bound_broken"] is True
+    assert f"diverged: the {s['divergence']['site']} at tick {d}" in p.stderr

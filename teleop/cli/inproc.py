@@ -20,7 +20,7 @@ from typing import Any
 
 from teleop import rlin_cache
 from teleop.errors import ConfigError
-from teleop.lifecycle import EXIT_INT, EXIT_PEER
+from teleop.lifecycle import EXIT_INT
 
 #: what ``--engine inproc`` cannot do, by flag: the processes' own
 PROCESS_ONLY = (("listen", "--listen"), ("zenoh_config", "--zenoh-config"), ("gui", "--gui"))
@@ -56,7 +56,7 @@ def cmd_run_inproc(a: argparse.Namespace) -> int:
 
 
 def _run(a: argparse.Namespace, plan: Any, run_id: str) -> int:
-    from teleop.cli.run import run_exit_code
+    from teleop.cli.run import finished_exit_code
     from teleop.cli.sinks import finish_recording, hand_over, make_recorder
     from teleop.lab.inproc import run_inproc
 
@@ -81,6 +81,7 @@ def _run(a: argparse.Namespace, plan: Any, run_id: str) -> int:
             print("teleop: terminated; stopping the run", file=sys.stderr)
             return EXIT_INT
         summary = res.summary(wall_time_s=time.monotonic() - t_start)
+        res.observer.release()
         rlin_cache.store(plan.cert)
     except KeyboardInterrupt:
         print("teleop: interrupted; stopping the run", file=sys.stderr)
@@ -91,6 +92,4 @@ def _run(a: argparse.Namespace, plan: Any, run_id: str) -> int:
         signal.signal(signal.SIGTERM, old)
         finish_recording(rec, summary, serve=bool(a.serve))
     hand_over(a, summary, rec)
-    if not summary.get("sites_complete", True):
-        return EXIT_PEER
-    return run_exit_code(summary)
+    return finished_exit_code(summary)

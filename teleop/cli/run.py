@@ -198,7 +198,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         with open_session([], [listen], mode="client", lease_ms=LAUNCHER_LEASE_MS) as ses:
             col = Collector(ses, run_id, token, plan, recorder=rec)
             finished = False
-            status = EXIT_PEER
+            status = EXIT_INT  # until _supervise says (a lost peer gets the short grace)
             try:
                 for role in ("master", "slave"):
                     children.append(Child(role, [f"{role}_site", *scen, "--connect", listen,
@@ -217,10 +217,15 @@ def cmd_run(a: argparse.Namespace) -> int:
                                   else STOP_GRACE_S)
                     # what arrived and was not read yet (an observer behind a loaded run) goes
                     # to the recording too: draining the local queues needs no router
-                    col.poll()
-                col.close()
+                    try:
+                        col.poll()
+                    finally:
+                        col.close()
+                else:
+                    col.close()
         wall = time.monotonic() - t_start
         summary = col.summary(wall_time_s=wall)
+        col.release()
         from teleop import rlin_cache
 
         rlin_cache.store(plan.cert)  # the next run of these gains reads r_lin from the cache
@@ -235,8 +240,15 @@ def cmd_run(a: argparse.Namespace) -> int:
             shutil.rmtree(work, ignore_errors=True)
         finish_recording(rec, summary, serve=bool(a.serve))
     hand_over(a, summary, rec)
+    return finished_exit_code(summary)
+
+
+def finished_exit_code(summary: dict[str, Any]) -> int:
+    """The exit code of a run that ended with its summary, either engine: a divergence is a
+    stop both sites made together (said, never a lost peer), sites that did not finish are a
+    lost peer (3), a partial summary is said; then ``run_exit_code``."""
     div = summary.get("divergence")
-    if div:  # a stop both sites made together, with its summary: never a lost peer
+    if div:
         print(f"teleop: the run diverged: the {div['site']} at tick {div['tick']} "
               f"({div['reason']}); both sites stopped there", file=sys.stderr)
     elif not summary.get("sites_complete", True):

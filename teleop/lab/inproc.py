@@ -26,6 +26,7 @@ imports the lab): it uses the sites' operators and scenes and the middleman's ch
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -95,11 +96,11 @@ class InprocResult:
 
     @property
     def us_per_site_tick(self) -> float:
-        return self.loop_s / (2 * self.n_ticks) * 1e6
+        return self.loop_s / (2 * self.n_ticks) * 1e6 if self.n_ticks else math.nan
 
     @property
     def cpu_us_per_site_tick(self) -> float:
-        return self.cpu_s / (2 * self.n_ticks) * 1e6
+        return self.cpu_s / (2 * self.n_ticks) * 1e6 if self.n_ticks else math.nan
 
     @property
     def rtf(self) -> float:
@@ -108,6 +109,14 @@ class InprocResult:
 
     def summary(self, *, wall_time_s: float) -> dict[str, Any]:
         return self.observer.summary(wall_time_s=wall_time_s)
+
+
+def _earliest_divergence(eng: Mapping[Site, SiteEngine]) -> dict[str, Any]:
+    """The site that diverged first (the master on a tie, as ``verdict.divergence_of`` orders
+    them), its tick and why: what both sites' final reports carry."""
+    found = [(e.diverged[0], s, e.diverged[1]) for s, e in eng.items() if e.diverged is not None]
+    tick, site, why = min(found)
+    return {"site": site, "tick": int(tick), "reason": why}
 
 
 def _site_final(k: int, n_ticks: int, eng: SiteEngine, inbox: ReleaseBuffer) -> dict[str, Any]:
@@ -174,6 +183,7 @@ def run_inproc(plan: Plan, *, agents: Mapping[Site, Agent] | None = None,
         sides = [(eng[s], inbox[s], inbox[other(s)].add, chans[direction_out(s)],
                   stats[direction_out(s)], records[direction_out(s)]) for s in SITES]
         done = 0
+        diverged: list[dict[str, Any]] = []
 
         def loop() -> int:
             t_loop0 = time.perf_counter()
@@ -193,6 +203,12 @@ def run_inproc(plan: Plan, *, agents: Mapping[Site, Agent] | None = None,
                             add(rt, j, t_send, out)
                         st.received += 1
                         st.released += len(rec[3])
+                    if eng["master"].diverged is not None or eng["slave"].diverged is not None:
+                        # a stop both sites make together after this tick (as the processes
+                        # do: teleop.site.process); no tick after it runs
+                        end = j + 1
+                        diverged.append(_earliest_divergence(eng))
+                        break
                 t_recv = time.perf_counter() - t_loop0
                 for (e, _, _, _, _, rb), rl in zip(sides, recs, strict=True):
                     rb.add_many(rl, t_recv)
@@ -207,6 +223,8 @@ def run_inproc(plan: Plan, *, agents: Mapping[Site, Agent] | None = None,
                             obs.add_net_records(d, m)
                 if progress is not None:
                     progress(k)
+                if diverged:
+                    break
             return k
 
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -226,6 +244,7 @@ def run_inproc(plan: Plan, *, agents: Mapping[Site, Agent] | None = None,
             obs.netstats[d] = _netstats(d, specs[d], chans[d], stats[d])
         for s in SITES:
             obs.finals[s] = _site_final(done, N, eng[s], inbox[s])
+            obs.finals[s]["diverged"] = diverged[0] if diverged else None
         return InprocResult(view=obs.view() if keep_rows else None, dt_s=dt,
                             finals=dict(obs.finals),
                             netstats=dict(obs.netstats),

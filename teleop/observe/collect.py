@@ -74,6 +74,11 @@ class RunObserver:
         self.acc.missing_ticks = self.joiner.unmatched  # the ticks only one site has
         return live_summary(self.plan, self.acc, self.finals, self.netstats, wall_time_s)
 
+    def release(self) -> None:
+        """The summary's spool files (the digest's q streams past their memory share): call
+        once the summary is made."""
+        self.acc.close()
+
 
 class Collector(RunObserver):
     """An observer of a run. It says hello (role ``observer-<name>``) until the middleman

@@ -87,7 +87,10 @@ class ExactSum:
     def value(self) -> float:
         if self.inf:
             return self.inf
-        return self.big / (1 << self._OFF)  # int / int: correctly rounded
+        try:
+            return self.big / (1 << self._OFF)  # int / int: correctly rounded
+        except OverflowError:  # a finite sum past the largest float: numpy's inf
+            return math.inf if self.big > 0 else -math.inf
 
 
 class Running:
