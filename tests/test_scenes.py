@@ -5,6 +5,8 @@ its impacts are counted and reported as a broken premise, never capped."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from teleop.errors import ConfigError
@@ -52,8 +54,10 @@ def test_wall_stiffness_and_damping_go_together(tmp_path) -> None:
     with pytest.raises(ConfigError, match="environment.wall_stiffness_n_per_m"):
         load_scenario(SCENARIOS / "planar2_wall.toml", {"environment.wall_stiffness_n_per_m": -1.0})
     bad = tmp_path / "bad.toml"
-    bad.write_text((SCENARIOS / "planar2_wall.toml").read_text()
-                   .replace("wall_damping_n_s_per_m = 2.0", ""))
+    text = (SCENARIOS / "planar2_wall.toml").read_text()
+    cut = re.sub(r"(?m)^wall_damping_n_s_per_m = .*$", "", text)
+    assert cut != text  # the line was there to cut
+    bad.write_text(cut)
     p = teleop("certify", str(bad), check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "wall_stiffness_n_per_m" in p.stderr
