@@ -18,7 +18,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 SPECS = ("e1_confinement", "e2_decay", "e3a_omega", "e3b_map", "e4_compare",
-         "e5_assumptions", "e6_conservatism", "e7_blind_spot", "e8_design_tradeoff")
+         "e5_assumptions", "e6_conservatism", "e7_blind_spot", "e8_design_tradeoff",
+         "e9_scheduled")
 
 
 def main(argv: list[str] | None = None) -> int:
