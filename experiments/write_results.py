@@ -647,6 +647,166 @@ def e8(doc: Doc, results: Path) -> None:
                    "steady error (a lower bound on any valid r_A). Measured (solid): the max "
                    "error of the run pushing at the input bound into the wall."})
 
+# --------------------------------------------------------------------------------------------
+
+#: e9's robots: the name its variants start with -> the scheduled scenario (constants, joint box)
+E9_ROBOTS = {"iiwa": "scenarios/iiwa_free_scheduled.toml",
+             "panda": "scenarios/panda_free_scheduled.toml"}
+
+
+def _r(x: float) -> str:
+    """A ratio with two significant digits, never in exponent form (240, not 2.4e+02)."""
+    return f"{float(f'{x:.2g}'):g}" if math.isfinite(x) and abs(x) < 1e6 else _g(x, 2)
+
+
+def _dur(s: float) -> str:
+    """A time constant in s, min or h."""
+    return f"{_g(s, 2)} s" if s < 120 else f"{_g(s / 60, 2)} min" if s < 7200 else \
+        f"{_g(s / 3600, 2)} h"
+
+
+def _e9_robot(scenario: Path) -> tuple[float, float]:
+    """(lambda2 / lambda1, the joint box's diagonal in rad) of a scenario's robot, from its
+    plan (the certificate's constants, the URDF's limits)."""
+    import numpy as np
+
+    from teleop.plan import make_plan
+    from teleop.scenario import load_scenario
+
+    plan = make_plan(load_scenario(scenario))
+    k = plan.constants["master"]
+    return k.lambda2 / k.lambda1, float(np.linalg.norm(plan.robot.joint_upper
+                                                       - plan.robot.joint_lower))
+
+
+def e9(doc: Doc, results: Path) -> None:
+    rep = doc.section(results, "e9_scheduled")
+    rows = _ok(rep.rows)
+    doc.p("**Question** (issue 12, `docs/theory.md` section 8): the paper's scalar gains give "
+          "one set of time constants to every mode of the arm, so on a 7-DOF arm whose inertia "
+          "spans orders of magnitude the lightest mode caps the gains (the 1 kHz loop) while "
+          "the heaviest needs them (Kbar). Scaling the stiffness and the damping injection with "
+          "each arm's own M(q) gives every mode the same rates. How much smaller are the "
+          "certified radii under the same design spec, and do the measured errors follow?")
+    doc.p("**Setup.**", str(rep.index.get("description") or ""))
+
+    def cell(robot: str, gains: str) -> Row | None:
+        return next((r for r in rows if r.get("variant") == f"{robot} {gains}"), None)
+
+    def x(a: Row, b: Row, col: str) -> float:  # how many times smaller b is than a
+        return num(a.get(col)) / num(b.get(col))
+
+    per, reading = [], []
+    for robot, scen in E9_ROBOTS.items():
+        a, b = cell(robot, "scalar"), cell(robot, "scheduled")
+        if a is None or b is None:
+            continue
+        ratio, diag = _e9_robot(HERE.parent / scen)
+        per.append(
+            f"{robot} (λ2/λ1 = {_r(ratio)} over the joint box, whose diagonal is "
+            f"{_g(diag)} rad): r_A {_g(num(a.get('bounds.r_A')))} → "
+            f"{_g(num(b.get('bounds.r_A')))} rad ({_g(x(a, b, 'bounds.r_A'), 2)}× smaller), "
+            f"r_A_tight {_g(num(a.get('bounds.r_A_tight')))} → "
+            f"{_g(num(b.get('bounds.r_A_tight')))} rad, r_lin "
+            f"{_g(num(a.get('bounds.r_lin')))} → {_g(num(b.get('bounds.r_lin')))} rad "
+            f"({_g(x(a, b, 'bounds.r_lin'), 2)}×), κ {_g(num(a.get('bounds.kappa')), 2)} → "
+            f"{_g(num(b.get('bounds.kappa')), 2)} 1/s at drag "
+            f"{_g(num(a.get('bounds.drag_nms')))} and {_g(num(b.get('bounds.drag_nms')))} "
+            f"N m s/rad; measured, the steady error {_g(num(a.get('error.steady')))} → "
+            f"{_g(num(b.get('error.steady')))} rad ({_g(x(a, b, 'error.steady'), 2)}×) and "
+            f"the sup after the release {_g(num(a.get('error.max_after_release')))} → "
+            f"{_g(num(b.get('error.max_after_release')))} rad "
+            f"({_g(x(a, b, 'error.max_after_release'), 2)}×)")
+        slack_a = num(a.get("bounds.r_A_tight")) / num(a.get("bounds.r_lin"))
+        slack_b = num(b.get("bounds.r_A_tight")) / num(b.get("bounds.r_lin"))
+        over = num(a.get("bounds.r_A")) > diag
+        kap = num(a.get("bounds.kappa"))
+        reading.append(
+            f"On the {robot} the scalar r_A of {_g(num(a.get('bounds.r_A')))} rad is "
+            + (f"larger than the joint box's diagonal ({_g(diag)} rad): the certificate holds "
+               "and says nothing a joint limit does not; it is " if over else
+               f"{_g(num(a.get('bounds.r_A')) / diag, 2)} of the joint box's diagonal and ")
+            + f"{_r(num(a.get('bounds.r_A')) / num(a.get('error.steady')))}× the measured "
+            f"steady error; V peaked at {_g(num(a.get('V.max_ratio_to_bound')), 2)} of its "
+            f"bound (κ = {_g(kap, 2)} 1/s, a time constant of {_dur(1 / kap)}; after the "
+            f"release V fell at a fitted {_g(num(a.get('m.decay.V_rate_fit')), 2)} 1/s, "
+            f"{_r(num(a.get('m.decay.V_rate_fit')) / kap)}× κ). The scheduled r_A of "
+            f"{_g(num(b.get('bounds.r_A')))} rad is "
+            f"{_r(num(b.get('bounds.r_A')) / num(b.get('error.steady')))}× its steady "
+            f"error, and V reached {_g(num(b.get('V.max_ratio_to_bound')), 2)} of its bound "
+            f"(V fell at {_g(num(b.get('m.decay.V_rate_fit')), 2)} 1/s, "
+            f"{_r(num(b.get('m.decay.V_rate_fit')) / num(b.get('bounds.kappa')))}× κ). "
+            f"r_A_tight / r_lin, the proof's slack over the frozen linear loop, is "
+            f"{_g(slack_a, 2)} for the scalar gains and {_g(slack_b, 2)} for the scheduled "
+            "ones: " + (
+                "most of the scalar r_A is slack the proof needs when one κ must serve every "
+                "mode, and the schedule removes it" if slack_a > 2 * slack_b else
+                f"the slack is about the same, so the gain (r_A "
+                f"{_g(x(a, b, 'bounds.r_A'), 2)}×) is the closed loop's own (r_lin "
+                f"{_g(x(a, b, 'bounds.r_lin'), 2)}×)"))
+    env = _sum(rows, "violations.envelope_ticks")
+    vo = _sum(rows, "violations.V_over_bound_ticks")
+    si = _sum(rows, "violations.outside_S_I_ticks")
+    tight = _sum(rows, "violations.envelope_tight_ticks")
+    prem = sum(_sum(rows, f"violations.{c}") for c in (
+        "speed_over_bound_ticks", "tau_h_over_bound_ticks", "tau_e_over_bound_ticks",
+        "age_over_dbar_ticks"))
+    cond = [str(r.get("variant")) for r in rows if r.get("bounds.speed_ok") is False]
+    at_start = all(math.isclose(num(r.get("error.max")), num(r.get("error.initial")),
+                                rel_tol=1e-9) for r in rows)
+    doc.p("**Measured:**", "; ".join(per) + "." if per else "no cell finished.",
+          f"Over the {len(rows)} runs: {env} ticks over the envelope ({tight} over the tight "
+          f"one), {vo} with V over its bound, {si} outside S_I, {prem} with a premise broken "
+          f"(speed, input or delay bounds); every cell certified: "
+          f"{'yes' if rows and all(r.get('bounds.feasible') for r in rows) else '**no**'}."
+          + (f" The speed premise is conditional (not implied by V, section 1 of "
+             f"`docs/theory.md`) in {', '.join(cond)}; the fastest joint speed was "
+             f"{_g(_max(rows, 'm.max_speed_rad_s'))} rad/s." if cond else "")
+          + (" The worst error of every run is its start offset (t = 0), the same in all "
+             f"four ({_g(_max(rows, 'error.max'))} rad): the scheduled r_A is below it, "
+             "which is no contradiction (S_A is where the error ends up, r_I = "
+             f"{_g(_min([r for r in rows if 'scheduled' in str(r.get('variant'))], 'bounds.r_I'))}"  # noqa: E501
+             "–"
+             f"{_g(_max([r for r in rows if 'scheduled' in str(r.get('variant'))], 'bounds.r_I'))}"  # noqa: E501
+             " rad bounds where it may go)." if at_start and rows else ""))
+    pairs = [(a, b) for rb in E9_ROBOTS
+             if (a := cell(rb, "scalar")) is not None and (b := cell(rb, "scheduled")) is not None]
+    lin = [x(a, b, "bounds.r_lin") for a, b in pairs]
+    meas = [x(a, b, c) for a, b in pairs for c in ("error.steady", "error.max_after_release")]
+    ra = [x(a, b, "bounds.r_A") for a, b in pairs]
+    rel = _min(rows, "m.decay.release_s")
+    doc.p("**Reading.**", ". ".join(reading) + "." if reading else "",
+          (f"Over both robots the certified radius shrinks {_g(min(ra), 2)}-"
+           f"{_g(max(ra), 2)}×, the measured errors {_g(min(meas), 2)}-{_g(max(meas), 2)}×, "
+           f"and r_lin (a lower bound on any valid r_A, the closed loop's own) "
+           f"{_g(min(lin), 2)}-{_g(max(lin), 2)}×." if pairs else ""),
+          f"The steady error is the largest over the second before the release "
+          f"({_g(rel - 1)}-{_g(rel)} s), while the start offset is still decaying: it says how "
+          "fast the slave caught up as much as where it settles. One seed, one start and one "
+          "delay trace per cell.")
+    doc.table(rep.rows, ["bounds.r_A", "bounds.r_A_tight", "bounds.r_lin", "bounds.drag_nms",
+                         "bounds.kappa", "error.max", "error.steady",
+                         "error.max_after_release", "V.max_ratio_to_bound",
+                         "violations.envelope_ticks", "violations.V_over_bound_ticks",
+                         "m.max_speed_rad_s"], lambda r: str(r.get("variant")))
+    for r in rep.rows:  # the tick label: the cell and its drag
+        r["x.e9_label"] = f"{r.get('variant')}\ndrag {_g(num(r.get('bounds.drag_nms')))}"
+    doc.figure(rep, "e9_scheduled", {
+        "kind": "bars", "label": "x.e9_label", "one": False, "log": True,
+        "y": ["bounds.r_A", "bounds.r_A_tight", "bounds.r_lin", "error.max", "error.steady",
+              "error.max_after_release"],
+        "labels": {"bounds.r_A": "r_A (certified)", "bounds.r_A_tight": "r_A tight",
+                   "bounds.r_lin": "r_lin (frozen linear loop)",
+                   "error.max": "max ‖e‖ (the start offset)",
+                   "error.steady": f"steady ‖e‖ ({_g(rel - 1)}-{_g(rel)} s)",
+                   "error.max_after_release": f"sup ‖e‖ after release (≥ {_g(rel)} s)"},
+        "ylabel": "[rad] (log)",
+        "title": "Scalar against inertia-scheduled gains: certified radii and measured errors",
+        "caption": "Per robot and gain set (both designed by `teleop design` under the same "
+                   "spec, the drag in N m s/rad under each label): the certified radii "
+                   "(r_A, r_A_tight), r_lin (a lower bound on any valid r_A) and the "
+                   "measured errors of the lockstep run, on a log scale."})
+
 
 def write_results(results: Path, docs: Path) -> Path:
     from teleop import __version__
@@ -664,14 +824,15 @@ def write_results(results: Path, docs: Path) -> Path:
           "--allow-uncertified`.")
     doc.p("Robot: the shipped planar 2-link arm (λ1 = 0.0446, λ2 = 3.14 kg m², c = 0.904; "
           "`teleop certify`), the same for master and slave; the vertical variant "
-          "(`experiments/assets/planar2_vertical.urdf`, same M(q)) only in experiment 5. "
+          "(`experiments/assets/planar2_vertical.urdf`, same M(q)) only in experiment 5, "
+          "the 7-DOF KUKA iiwa and Franka Panda only in experiment 9. "
           "Errors are ‖q_m − q_s‖ in rad; 'certified' means the corrected Theorem 2 of "
           "THEORY.md (or Theorem 1 for didi-direct) holds, 'printed' the paper's conditions as "
           f"printed. teleop {__version__}.")
     sections: list[tuple[str, Callable[[Doc, Path], None]]] = [
         ("e1_confinement", e1), ("e2_decay", e2), ("e3a_omega", e3), ("e4_compare", e4),
         ("e5_assumptions", e5), ("e6_conservatism", e6), ("e7_blind_spot", e7),
-        ("e8_design_tradeoff", e8)]
+        ("e8_design_tradeoff", e8), ("e9_scheduled", e9)]
     codes: dict[str, set[str]] = {}
     for name, fn in sections:
         if not (results / name / "results.json").is_file():
@@ -693,8 +854,9 @@ def write_results(results: Path, docs: Path) -> Path:
         "- Wall clock: every run here is lockstep (the delay is exactly what the middleman "
         "adds, plus the one-tick hold); `--clock wall` adds scheduling jitter that these sweeps "
         "do not measure.",
-        "- One robot (the planar 2-link arm); the shipped iiwa and panda need gains scaled to "
-        "their λ1 (THEORY.md) and were not swept.",
+        "- The 7-DOF arms (iiwa, panda) only in experiment 9: one free-motion run per robot and "
+        "gain set, no wall, no sweep of the delay bound, the drag or the start; experiments 1-8 "
+        "use the planar 2-link arm.",
         "- Single seeds for most cells: the delay models are random, so a cell is one draw; "
         "experiment 2 uses two seeds.",
         "- Experiment 6 tries three input directions, all loading the wall; the worst case over "
