@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from teleop.net import link
-from teleop.procs import module_pid, run_processes
+from teleop.procs import alive, descendants, module_pid, run_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "scenarios" / "demo.toml"
@@ -81,33 +81,6 @@ def _wait_ticks(ep: str, run_id: str, site: str, batches: int = 5,
                 got += 1
 
 
-def _alive(pids: set[int]) -> set[int]:
-    out = set()
-    for p in pids:
-        with contextlib.suppress(OSError):
-            if Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z":
-                out.add(p)
-    return out
-
-
-def _descendants(pid: int) -> set[int]:
-    parent: dict[int, int] = {}
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            with contextlib.suppress(OSError):
-                parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text()
-                                     .rsplit(")", 1)[-1].split()[1])
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        q = todo.pop()
-        for c, pp in parent.items():
-            if pp == q and c not in out:
-                out.add(c)
-                todo.append(c)
-    return out
-
-
 def fault(i: int, victim: str, sig: int, clock: str = "lockstep") -> dict[str, float | int]:
     """A peer killed or frozen: time until `teleop run` has exited (everything stopped, exit
     code 3), and how many processes of the run are left 0.5 s later."""
@@ -129,7 +102,7 @@ def fault(i: int, victim: str, sig: int, clock: str = "lockstep") -> dict[str, f
         with contextlib.suppress(ProcessLookupError):  # the launcher already killed it
             os.kill(pid, signal.SIGCONT)
     time.sleep(0.5)
-    return {"seconds": took, "rc": rc, "orphans": len(_alive(kids))}  # type: ignore[dict-item]
+    return {"seconds": took, "rc": rc, "orphans": len(alive(kids))}  # type: ignore[dict-item]
 
 
 def lockstep_fault(i: int, victim: str, sig: int) -> dict[str, float | int]:
@@ -141,16 +114,16 @@ def killed_launcher(i: int, clock: str, *extra: str) -> dict[str, float | int]:
     run_id = f"bench-orphans-{clock}-{i}"
     p, ep = _observed_run(run_id, "--duration", "120", "--clock", clock, *extra)
     _wait_ticks(ep, run_id, "master")
-    pids = _descendants(p.pid)
+    pids = descendants(p.pid)
     t0 = time.monotonic()
     p.kill()
     p.wait()
     left = pids
     while left and time.monotonic() - t0 < 10.0:
-        left = _alive(left)
+        left = alive(left)
         time.sleep(0.02)
     took = time.monotonic() - t0
-    for q in _alive(left):
+    for q in alive(left):
         with contextlib.suppress(ProcessLookupError):
             os.kill(q, signal.SIGKILL)
     return {"seconds": took, "processes": len(pids), "left_after_10s": len(left)}

@@ -1,5 +1,6 @@
 """The processes of a run, found by their command line (every process of a run carries
-``--run-id RUN``): for tests and benchmarks that signal, watch or measure one of them."""
+``--run-id RUN``): for tests and benchmarks that signal, watch or measure one of them; and
+what /proc says of a process (its state, its descendants) for them and the launcher."""
 
 from __future__ import annotations
 
@@ -29,3 +30,38 @@ def module_pid(run_id: str, module: str) -> int | None:
         if any(a == "-m" and b == module for a, b in zip(args, args[1:], strict=False)):
             return pid
     return None
+
+
+def proc_state(pid: int) -> str | None:
+    """The state letter /proc gives `pid` (R, S, T stopped, Z zombie, ...); None if gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat.rsplit(")", 1)[-1].split()[0]  # after the command name, which may hold ")"
+
+
+def alive(pids: set[int]) -> set[int]:
+    """Those of `pids` still running (a zombie has ended: only its parent's wait is due)."""
+    return {p for p in pids if proc_state(p) not in (None, "Z")}
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below `pid` (children, grandchildren, ...), from /proc."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = Path(f"/proc/{d}/stat").read_text()
+            except OSError:
+                continue
+            parent[int(d)] = int(stat.rsplit(")", 1)[-1].split()[1])
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for c, pp in parent.items():
+            if pp == p and c not in out:
+                out.add(c)
+                todo.append(c)
+    return out

@@ -23,7 +23,7 @@ import pytest
 from helpers import ROOT, SCENARIOS, run_summary, teleop
 
 from teleop.net import link, samples, wire
-from teleop.procs import module_pid, run_processes
+from teleop.procs import alive, descendants, module_pid, run_processes
 from teleop.site.process import TELE_BATCH
 
 DEMO = SCENARIOS / "demo.toml"
@@ -204,40 +204,6 @@ def test_killed_peer_stops_the_run_and_names_it(tmp_path, victim):
     assert victim.split("_")[0] in err and "killed by signal 9" in err
     assert took < 60.0  # generous: the 2 s goal is a figure of bench/reliability.py
     wait_for(lambda: not run_pids(run_id), 10, "no orphan process")
-
-
-def descendants(pid: int) -> set[int]:
-    """Every live process below `pid` (children, grandchildren, ...), from /proc."""
-    parent: dict[int, int] = {}
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                stat = Path(f"/proc/{d}/stat").read_text()
-            except OSError:
-                continue
-            parent[int(d)] = int(stat.rsplit(")", 1)[-1].split()[1])
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        for c, pp in parent.items():
-            if pp == p and c not in out:
-                out.add(c)
-                todo.append(c)
-    return out
-
-
-def alive(pids: set[int]) -> set[int]:
-    """Those of `pids` still running (a zombie has ended: only its parent's wait is due)."""
-    out = set()
-    for p in pids:
-        try:
-            state = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[-1].split()[0]
-        except OSError:
-            continue
-        if state != "Z":
-            out.add(p)
-    return out
 
 
 #: the goal (issue 14): a frozen or killed process of any role, either clock, has everything

@@ -105,11 +105,9 @@ class Child:
 
     def frozen(self) -> bool:
         """Stopped (SIGSTOP, a debugger): it cannot act on SIGTERM until continued."""
-        try:
-            stat = Path(f"/proc/{self.proc.pid}/stat").read_text()
-        except OSError:
-            return False
-        return stat.rsplit(")", 1)[-1].split()[0] in ("T", "t")
+        from teleop.procs import proc_state
+
+        return proc_state(self.proc.pid) in ("T", "t")
 
     def terminate(self) -> None:
         if self.proc.poll() is None:
