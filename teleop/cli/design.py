@@ -265,11 +265,7 @@ def cmd_design(a: argparse.Namespace) -> int:
         return 0
     print_certificate(plan, report)
     _print_design(out)
-    if path is None:
-        print("\n# ---- scenario (use --out FILE to write it) ----")
-        print(text)
-    else:
-        print(f"scenario written to {path}")
+    _print_scenario(text, path)
     return 0
 
 
@@ -429,9 +425,14 @@ def _cmd_design_scheduled(a: argparse.Namespace, urdf: str, robot_name: str, n: 
           f"p' = {cert.p_prime:.6g}; drag {cert.drag_nms:.6g} N m s/rad")
     for note in out["notes"]:
         print(f"note: {note}")
+    _print_scenario(text, path)
+    return 0
+
+
+def _print_scenario(text: str, path: Path | None) -> None:
+    """The designed scenario on the console, or where ``--out`` wrote it."""
     if path is None:
         print("\n# ---- scenario (use --out FILE to write it) ----")
         print(text)
     else:
         print(f"scenario written to {path}")
-    return 0
