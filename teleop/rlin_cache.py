@@ -11,17 +11,15 @@ summary). A missing, unreadable or read-only cache only costs the computation.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
-import os
 import pathlib
 import pickle
-import tempfile
 from typing import Any
 
 from teleop.robot.constants import cache_dir as constants_dir
+from teleop.robot.constants import store_json
 from teleop.theory.certificate import Certificate
 
 #: bump when linear.r_lin changes, so stale numbers are not reused
@@ -65,15 +63,4 @@ def store(cert: Certificate) -> None:
     r, at = value
     if r is not None and not math.isfinite(r):
         return
-    try:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=f.parent, prefix=".tmp-", suffix=".json")
-    except OSError:
-        return
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump({"r_lin": r, "at": dict(at)}, fh)
-        os.replace(tmp, f)  # atomic: a concurrent run never reads half a file
-    except OSError:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+    store_json(f, {"r_lin": r, "at": dict(at)})

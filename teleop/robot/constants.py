@@ -85,7 +85,7 @@ def constants_for(
         )
         name = robot.name
     if use_cache:
-        _store(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
+        store_json(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
     return rc
 
 
@@ -98,8 +98,9 @@ def _load(file: pathlib.Path) -> RobotConstants | None:
         return None
 
 
-def _store(file: pathlib.Path, data: dict[str, object]) -> None:
-    """Atomic write (temp file + rename), so concurrent runs never read half a file."""
+def store_json(file: pathlib.Path, data: dict[str, object]) -> None:
+    """Atomic write (temp file + rename), so concurrent runs never read half a file; a cache
+    that cannot be written is no error (the value is only recomputed next time)."""
     try:
         file.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=".tmp-", suffix=".json")
