@@ -41,6 +41,7 @@ from teleop.net.roles import DIRECTIONS, SITES, Direction, Site, direction_out, 
 from teleop.observe.collect import RunObserver
 from teleop.observe.summary import digest
 from teleop.observe.telemetry import JointView
+from teleop.observe.verdict import divergence_of
 from teleop.plan import Plan
 from teleop.robot.arm import Robot
 from teleop.site.engine import Agent, NoAgent, ReleaseBuffer, SiteEngine
@@ -112,11 +113,14 @@ class InprocResult:
 
 
 def _earliest_divergence(eng: Mapping[Site, SiteEngine]) -> dict[str, Any]:
-    """The site that diverged first (the master on a tie, as ``verdict.divergence_of`` orders
-    them), its tick and why: what both sites' final reports carry."""
-    found = [(e.diverged[0], s, e.diverged[1]) for s, e in eng.items() if e.diverged is not None]
-    tick, site, why = min(found)
-    return {"site": site, "tick": int(tick), "reason": why}
+    """The site that diverged first, its tick and why (what both sites' final reports carry),
+    by the rule ``verdict.divergence_of`` applies to the processes' reports."""
+    own: dict[str, Any] = {
+        s: {"diverged": {"site": s, "tick": e.diverged[0], "reason": e.diverged[1]}}
+        for s, e in eng.items() if e.diverged is not None}
+    found = divergence_of(own)
+    assert found is not None  # called once a site has diverged
+    return found
 
 
 def _site_final(k: int, n_ticks: int, eng: SiteEngine, inbox: ReleaseBuffer) -> dict[str, Any]:
