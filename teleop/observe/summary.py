@@ -101,7 +101,10 @@ class SummaryAccumulator:
     run's last second: a ring of that second's errors.
     """
 
-    SPOOL_MEM_BYTES = 8 << 20
+    #: held in memory per site before the spool moves to a file: small, because the spool grows
+    #: with the run (8 MiB here was a 10-minute wall run's launcher growing by 6 %, bench/README
+    #: "Soak"); a file costs a short run nothing it would notice
+    SPOOL_MEM_BYTES = 256 << 10
 
     def __init__(self, plan: Plan) -> None:
         self.plan = plan
