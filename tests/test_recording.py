@@ -372,3 +372,41 @@ def test_a_recording_that_cannot_be_flushed_is_said_and_keeps_the_teardown(tmp_p
     said = out.getvalue().strip().splitlines()
     assert len(said) == 1 and "could not be flushed" in said[0] and "r.rrd" in said[0]
     assert lifecycle.teardown_needed()
+
+
+def _timeline_chunks(path: Path, entity: str) -> int:
+    return sum(1 for c in _chunks(path).get(entity, []) if not c.is_static)
+
+
+def test_a_file_only_recording_coalesces_longer_than_a_live_one(tmp_path: Path, plan: Plan,
+                                                                 view: JointView) -> None:
+    """The SDK keeps a footer row per chunk in memory until close, so a file-only recorder holds
+    batches for FILE_COALESCE_TICKS (the chunk rate is its memory growth, bench/README "Soak");
+    the middleman's records are held the same way, one chunk per entity for many batches."""
+    from teleop.recording.writer import COALESCE_TICKS, FILE_COALESCE_TICKS
+
+    assert FILE_COALESCE_TICKS > COALESCE_TICKS
+    q, added, counts = ent.site_vector("master", "q"), ent.net_added_delay("master_to_slave"), \
+        ent.net_counts("master_to_slave")
+    runs = {}
+    for name, kw in (("file", {}), ("short", {"coalesce_ticks": COALESCE_TICKS // 4})):
+        path = tmp_path / f"{name}.rrd"
+        with Recorder(save=path, run_id="c", out=io.StringIO(), **kw) as rec:
+            assert not rec.live
+            log_run(rec, plan, view)
+            for k in range(8):
+                rec.log_net_records("master_to_slave", _netrecs(125 * k, 125))
+        runs[name] = path
+    n = len(view.t)
+    assert _timeline_chunks(runs["file"], q) == 1
+    assert _timeline_chunks(runs["short"], q) == math.ceil(n / (COALESCE_TICKS // 4))
+    for path in runs.values():  # the same data whichever way it was cut
+        assert _rows(_chunks(path)[q]) == n
+        assert read_recording(path).net_counts["master_to_slave"]["received"] == 1000
+    assert _timeline_chunks(runs["file"], added) == 1
+    assert _rows(_chunks(runs["file"])[added]) == 900
+    # the cumulative counts keep one row per middleman batch, in one chunk
+    assert _timeline_chunks(runs["file"], counts) == 1
+    assert _rows(_chunks(runs["file"])[counts]) == 8
+    np.testing.assert_array_equal(read_recording(runs["file"]).sites["master"]["q"],
+                                  read_recording(runs["short"]).sites["master"]["q"])

@@ -17,7 +17,7 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from teleop.recording.viewer import ViewerServer, has_display, reachable
-from teleop.recording.writer import Recorder
+from teleop.recording.writer import COALESCE_TICKS, FILE_COALESCE_TICKS, Recorder
 
 
 def test_headless_spawn_starts_no_viewer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -45,6 +45,7 @@ def test_serve_headless(tmp_path: Path) -> None:
     out = io.StringIO()
     rec = Recorder(serve=True, run_id="served", out=out)
     assert rec.server is not None and rec.web_url and "?url=rerun%2Bhttp" in rec.web_url
+    assert rec.live and rec.coalesce_ticks == COALESCE_TICKS  # a viewer is kept current
     assert rec.web_url in out.getvalue()
     with urllib.request.urlopen(rec.web_url.split("?")[0], timeout=10) as r:
         assert r.status == 200
@@ -65,6 +66,8 @@ def test_viewer_to_nobody_is_skipped(tmp_path: Path) -> None:
     out = io.StringIO()
     with Recorder(viewer=url, save=tmp_path / "v.rrd", out=out) as rec:
         assert rec.enabled
+        # only the file is left: the file's coalescing, not the live one
+        assert not rec.live and rec.coalesce_ticks == FILE_COALESCE_TICKS
     assert f"no viewer listening at {url}" in out.getvalue()
 
 

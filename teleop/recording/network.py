@@ -4,6 +4,7 @@ send tick, release lateness (wall mode), cumulative counts and the delay histogr
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,26 +38,44 @@ class NetLog:
         self.cols = cols
         self._counts: dict[str, _Counts] = {}
 
-    def log(self, direction: str, records: Any, dt: float) -> None:
-        """One ``wire.NetRecords`` batch."""
+    def log(self, direction: str, batches: Sequence[Any], dt: float) -> None:
+        """Consecutive ``wire.NetRecords`` batches of one direction, one chunk per entity: the
+        added delays and release lateness of every record, the cumulative counts after each
+        batch (one row per batch, at its last sequence number), the histogram after the last."""
         cols = self.cols
         st = self._counts.setdefault(direction, _Counts())
-        seq = np.asarray(records.seq, np.int64)
-        if len(seq):
-            self._delays(direction, records, seq, dt, st)
-        if records.released_seq and records.lateness_s:
-            rs = np.asarray(records.released_seq, np.int64)
+        d_seq: list[Any] = []
+        d_val: list[Any] = []
+        l_seq: list[Any] = []
+        l_val: list[Any] = []
+        c_seq: list[int] = []
+        c_val: list[list[int]] = []
+        for records in batches:
+            seq = np.asarray(records.seq, np.int64)
+            if len(seq):
+                got, first = self._delays(records, seq, st)
+                d_seq.append(seq[got])
+                d_val.append(first)
+            if records.released_seq and records.lateness_s:
+                l_seq.append(np.asarray(records.released_seq, np.int64))
+                l_val.append(np.asarray(records.lateness_s, float))
+            st.rejected += int(sum(records.rejected.values()))
+            c_seq.append(int(seq.max()) if len(seq) else (
+                int(max(records.released_seq)) if records.released_seq else 0))
+            c_val.append([st.received, st.lost, st.duplicated, st.reordered, st.rejected])
+        if d_seq and sum(len(x) for x in d_seq):
+            cols.series(ent.net_added_delay(direction), cols.index(np.concatenate(d_seq), dt),
+                        np.concatenate(d_val), [f"added delay {direction}"], [(31, 119, 180)])
+        if l_seq:
+            rs = np.concatenate(l_seq)
             order = np.argsort(rs, kind="stable")
             cols.series(ent.net_lateness(direction), cols.index(rs[order], dt),
-                        np.asarray(records.lateness_s, float)[order],
+                        np.concatenate(l_val)[order],
                         [f"release lateness {direction}"], [(127, 127, 127)])
-        st.rejected += int(sum(records.rejected.values()))
-        last = int(seq.max()) if len(seq) else (
-            int(max(records.released_seq)) if records.released_seq else 0)
-        idx = cols.index(np.array([last], np.int64), dt)
-        cols.series(ent.net_counts(direction), idx,
-                    np.array([[st.received, st.lost, st.duplicated, st.reordered, st.rejected]],
-                             float), list(ent.NET_COUNT_FIELDS), _COUNT_COLORS)
+        if not c_seq:
+            return
+        cols.series(ent.net_counts(direction), cols.index(np.array(c_seq, np.int64), dt),
+                    np.array(c_val, float), list(ent.NET_COUNT_FIELDS), _COUNT_COLORS)
         if st.hist:
             hi = max(st.hist)
             counts = np.zeros(hi + 1)
@@ -64,21 +83,21 @@ class NetLog:
                 if b >= 0:
                     counts[b] = k
             cols.rec.send_columns(
-                ent.net_histogram(direction), indexes=idx,
+                ent.net_histogram(direction),
+                indexes=cols.index(np.array(c_seq[-1:], np.int64), dt),
                 columns=rr.BarChart.columns(
                     values=counts[None, :],
                     abscissa=(np.arange(hi + 1) * ent.NET_HIST_BIN_S * 1e3)[None, :]))
 
-    def _delays(self, direction: str, records: Any, seq: Any, dt: float, st: _Counts) -> None:
+    def _delays(self, records: Any, seq: Any, st: _Counts) -> tuple[Any, Any]:
+        """The records' counts into ``st``; which records got through and their first copy's
+        added delay."""
         delays = records.delays_s
         got = np.array([len(d) > 0 for d in delays], bool)
-        if np.any(got):
-            first = np.array([d[0] for d, g in zip(delays, got, strict=True) if g])
-            self.cols.series(ent.net_added_delay(direction), self.cols.index(seq[got], dt),
-                             first, [f"added delay {direction}"], [(31, 119, 180)])
-            for d in first:
-                b = int(d // ent.NET_HIST_BIN_S)
-                st.hist[b] = st.hist.get(b, 0) + 1
+        first = np.array([d[0] for d, g in zip(delays, got, strict=True) if g], float)
+        for d in first:
+            b = int(d // ent.NET_HIST_BIN_S)
+            st.hist[b] = st.hist.get(b, 0) + 1
         rts = records.release_tick
         for i, d in enumerate(delays):
             st.received += 1
@@ -92,3 +111,4 @@ class NetLog:
             if min(pts) < st.max_release:
                 st.reordered += 1
             st.max_release = max(st.max_release, max(pts))
+        return got, first

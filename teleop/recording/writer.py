@@ -46,6 +46,13 @@ from teleop.recording.world import WORLD_RATE_HZ, World
 #: carries its schema (~1.5 KB), so 100-tick batches would cost ~10x more per tick
 COALESCE_TICKS = 1000
 MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
+#: With only a file to write (no viewer to keep current), batches are held longer: the SDK keeps
+#: one footer manifest row per chunk in memory until the file is closed (~1.5 KB per chunk, ~60
+#: entities), so the chunk rate is the recording process's memory growth (bench/README "Soak"):
+#: ~165 chunks/s (0.25 MiB/s) at the live coalescing above, ~8 chunks/s at these. What a killed
+#: process loses of its file is at most this much more.
+FILE_COALESCE_TICKS = 10_000
+FILE_MAX_LATENCY_S = 10.0
 
 
 def _text(obj: Any) -> rr.TextDocument:
@@ -68,16 +75,15 @@ class Recorder:
                  role: str = "main", save: str | Path | None = None, viewer: str | None = None,
                  spawn: bool = False, serve: bool | str = False, blueprint: Any = None,
                  world_rate_hz: float = WORLD_RATE_HZ, write_footer: bool = True,
-                 coalesce_ticks: int = COALESCE_TICKS, max_latency_s: float = MAX_LATENCY_S,
+                 coalesce_ticks: int | None = None, max_latency_s: float | None = None,
                  out: Any = None) -> None:
         self.run_id = run_id or f"r{int(time.time())}-{uuid.uuid4().hex[:6]}"
         self.recording_id = recording_id or self.run_id
         self.role = role
         self.world_rate_hz = world_rate_hz
-        self.coalesce_ticks = max(1, int(coalesce_ticks))
-        self.max_latency_s = max_latency_s
         self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
         self._pending_joint: list[tuple[JointView, Any]] = []
+        self._pending_net: dict[str, list[tuple[Any, float]]] = {}
         self._since: dict[str, float] = {}
         self._out = out if out is not None else sys.stderr
         self.server: ViewerServer | None = None
@@ -91,6 +97,12 @@ class Recorder:
 
         sinks = self._sinks(viewer=viewer, spawn=spawn, serve=serve, write_footer=write_footer)
         self.enabled = bool(sinks)
+        #: a viewer is fed (not only a file): batches are sent at the live coalescing
+        self.live = len(sinks) > (self.save_path is not None)
+        self.coalesce_ticks = max(1, int(coalesce_ticks if coalesce_ticks is not None else (
+            COALESCE_TICKS if self.live else FILE_COALESCE_TICKS)))
+        self.max_latency_s = float(max_latency_s if max_latency_s is not None else (
+            MAX_LATENCY_S if self.live else FILE_MAX_LATENCY_S))
         # only when enabled (a disabled stream warns on every call)
         self.rec: rr.RecordingStream
         self._cols: Columns
@@ -162,6 +174,8 @@ class Recorder:
             for site in list(self._pending_site):
                 self._flush_site(site)
             self._flush_joint()
+            for direction in list(self._pending_net):
+                self._flush_net(direction)
         self.rec.flush(timeout_sec=timeout_s)
 
     def close(self, *, keep_serving: bool = False) -> None:
@@ -295,12 +309,19 @@ class Recorder:
                 self._flush_joint()
 
     def log_net_records(self, direction: str, records: Any, dt_s: float | None = None) -> None:
-        """One ``wire.NetRecords`` batch (``teleop.recording.network``), sent at once."""
+        """One ``wire.NetRecords`` batch (``teleop.recording.network``), held like site batches
+        (the middleman reports ~12 times a second per direction)."""
         if not self.enabled:
             return
         dt = self._dt(dt_s, "log_net_records")
         with self._lock:
-            self._net.log(direction, records, dt)
+            key = f"net/{direction}"
+            held = self._pending_net.setdefault(direction, [])
+            if not held:
+                self._since[key] = time.monotonic()
+            held.append((records, dt))
+            if self._due(key, sum(len(r.seq) for r, _ in held)):
+                self._flush_net(direction)
 
     def _due(self, key: str, ticks: int) -> bool:
         return ticks >= self.coalesce_ticks or \
@@ -314,6 +335,11 @@ class Recorder:
         dt = held[0][2]
         log_site(self._cols, trace, dt, wall, self.plan)
         self._world.log_poses(trace, dt, wall)
+
+    def _flush_net(self, direction: str) -> None:
+        held = self._pending_net.pop(direction, [])
+        if held:
+            self._net.log(direction, [r for r, _ in held], held[0][1])
 
     def _flush_joint(self) -> None:
         held, self._pending_joint = self._pending_joint, []
