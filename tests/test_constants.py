@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -251,3 +252,61 @@ def test_constants_module_does_not_import_pybullet() -> None:
     )
     root = pathlib.Path(__file__).resolve().parents[1]
     subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
+
+
+_SLOW_COMPUTE = """
+import pathlib, sys, time
+import teleop.robot.constants as rc
+real = rc.estimate_constants
+log = pathlib.Path(sys.argv[1])
+
+def slow(*a, **k):
+    with log.open("a") as f:
+        f.write("computed\\n")
+    (log.parent / "started").touch()  # the other process may start now
+    time.sleep(1.0)  # longer than the other one needs to reach the cache
+    return real(*a, **k)
+
+rc.estimate_constants = slow
+print(rc.constants_for("planar2", n_samples=50, refine=1).to_dict())
+"""
+
+
+def test_processes_computing_the_same_constants_take_turns(tmp_path: pathlib.Path) -> None:
+    """A run's processes plan at once (issue 15's parallel spawn): on a cold cache the first
+    computes the constants and the others wait for its file instead of computing them again
+    (the iiwa: ~10 s of a core each). The second process starts only once the first is inside
+    its computation, so without the lock it would compute them too."""
+    env = {**os.environ, "TELEOP_CACHE_DIR": str(tmp_path / "cache")}
+    log = tmp_path / "log"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-c", _SLOW_COMPUTE, str(log)]
+    first = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "started").exists():
+            assert first.poll() is None and time.monotonic() < deadline, "first never computed"
+            time.sleep(0.02)
+        second = subprocess.run(cmd, cwd=root, env=env, stdout=subprocess.PIPE, text=True,
+                                timeout=60, check=True)
+        out_first = first.communicate(timeout=60)[0]
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 0
+    assert log.read_text().splitlines() == ["computed"]  # once, by the first
+    assert second.stdout == out_first  # the second read the first's file
+
+
+def test_a_lock_held_too_long_is_waited_out(tmp_path: pathlib.Path) -> None:
+    """A holder that never finishes (a stopped process) costs a waiter ``wait_s``, then the
+    waiter computes anyway; the lock is free again once the holder leaves."""
+    f = tmp_path / "x.json"
+    with rcmod.computing(f) as held:
+        assert held
+        t = time.monotonic()
+        with rcmod.computing(f, wait_s=0.3) as held2:
+            assert not held2
+        assert 0.3 <= time.monotonic() - t < 5.0
+    with rcmod.computing(f, wait_s=0.0) as held3:
+        assert held3

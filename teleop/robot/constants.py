@@ -9,11 +9,14 @@ Meshes do not enter the key: with `URDF_USE_INERTIA_FROM_FILE` the inertias come
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import pathlib
 import tempfile
+import time
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -24,6 +27,9 @@ from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_
 # 2: c_A and c_M (the inertia schedule's constants) added; lambda_1, lambda_2, c unchanged.
 METHOD_VERSION = 2
 CACHE_ENV = "TELEOP_CACHE_DIR"
+#: how long a process waits for another one computing the same constants before it computes them
+#: itself (the iiwa takes ~10 s on one core of the 2-core VM; a run's processes plan at once)
+LOCK_WAIT_S = 120.0
 
 
 def cache_dir() -> pathlib.Path:
@@ -69,10 +75,23 @@ def constants_for(
     path = resolve_urdf(urdf_spec)
     key = cache_key(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)
     file = cache_dir() / f"{key}.json"
-    if use_cache:
+    if not use_cache:
+        return _estimate(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)[0]
+    cached = _load(file)
+    if cached is not None:
+        return cached
+    # the processes of one run plan at once: one computes, the others wait for its file
+    with computing(file):
         cached = _load(file)
         if cached is not None:
             return cached
+        rc, name = _estimate(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)
+        store_json(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
+    return rc
+
+
+def _estimate(path: pathlib.Path, *, n_samples: int, seed: int, margin: float,
+              refine: int) -> tuple[RobotConstants, str]:
     with Robot(str(path), gravity=False) as robot:
         rc = estimate_constants(
             lambda q: np.array(robot.mass_matrix(q)),
@@ -83,10 +102,41 @@ def constants_for(
             margin=margin,
             refine=refine,
         )
-        name = robot.name
-    if use_cache:
-        store_json(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
-    return rc
+        return rc, robot.name
+
+
+@contextlib.contextmanager
+def computing(file: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[bool]:
+    """Held while this process computes what goes into ``file``: an advisory lock on
+    ``file``'s ``.lock`` beside it, so that processes computing the same value at once take
+    turns (the first computes, the next finds its file). Yields whether the lock is held: a
+    cache that cannot be locked (read-only, no flock) or a holder slower than ``wait_s`` (a
+    stopped process) is waited out, then the value is computed anyway. The kernel drops the
+    lock of a process that dies."""
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(file.with_suffix(".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        yield False
+        return
+    try:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                held = True
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    held = False
+                    break
+                time.sleep(0.05)
+            except OSError:
+                held = False
+                break
+        yield held
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _load(file: pathlib.Path) -> RobotConstants | None:
