@@ -266,3 +266,54 @@ def test_background_publisher_keeps_order_and_flushes_on_close() -> None:
                 assert got == payloads
             finally:
                 mb.close()
+
+
+def test_pull_mailbox_takes_samples_from_zenohs_channel_on_the_readers_thread() -> None:
+    """The wall loop's mailbox (pull=True): nothing runs on arrival; the reader takes every
+    sample in order with len/pop/drain, `received` counts them, wait/get time out and return on
+    close, and it refuses what needs a callback (a wakeup)."""
+    keys = link.Keys(RUN)
+    with link.open_session(["tcp/127.0.0.1:0"], [], mode="router") as hub:
+        eps = link.bound_endpoints(hub)
+        with link.open_session([], eps, mode="client") as a, \
+                link.open_session([], eps, mode="client") as b:
+            with pytest.raises(ValueError):
+                link.Mailbox(b, keys.m2s_rx, pull=True, wakeup=threading.Event())
+            mb = link.Mailbox(b, keys.m2s_rx, pull=True)
+            try:
+                with link.Publisher(a, keys.m2s_rx) as pub:
+                    assert pub.wait_matching(5.0)
+                    assert mb.drain() == [] and mb.pop() is None and len(mb) == 0
+                    assert not mb.wait(0.01) and mb.get(0.01) is None
+                    for i in range(5):
+                        pub.put(bytes([i]))
+                    assert mb.get(5.0) == b"\x00"  # waits for the first, takes one
+                    deadline = time.monotonic() + 5.0
+                    while len(mb) < 4 and time.monotonic() < deadline:
+                        mb.wait(0.1)
+                    assert mb.pop() == b"\x01"
+                    assert mb.drain() == [b"\x02", b"\x03", b"\x04"]
+                    assert mb.received == 5 and mb.dropped == 0 and len(mb) == 0
+                    # a burst larger than one read, taken whole and in order by one drain
+                    for i in range(300):
+                        pub.put(i.to_bytes(2, "big"))
+                    got: list[bytes] = []
+                    deadline = time.monotonic() + 10.0
+                    while len(got) < 300 and time.monotonic() < deadline:
+                        if mb.wait(0.1):
+                            got.extend(mb.drain())
+                    assert got == [i.to_bytes(2, "big") for i in range(300)]
+                    assert mb.received == 305
+                # close() from another thread ends a wait at once and is idempotent; what
+                # comes after is nothing, never an exception
+                t = threading.Thread(target=mb.get, args=(10.0,))
+                t.start()
+                time.sleep(0.05)
+                t0 = time.monotonic()
+                mb.close()
+                mb.close()
+                t.join(2.0)
+                assert not t.is_alive() and time.monotonic() - t0 < 1.0
+                assert mb.drain() == [] and mb.pop() is None and len(mb) == 0
+            finally:
+                mb.close()

@@ -397,7 +397,21 @@ class Mailbox:
     bench/README.md). Only for a process whose other threads release the GIL often (a site
     loop with a short switch interval): while the callback waits for the GIL, that session
     receives nothing else.
+
+    `pull=True` calls no Python on arrival at all: the subscriber queues the samples in Zenoh's
+    own channel (`zenoh.handlers.FifoChannel(maxlen)`, in Rust) and the reading thread takes
+    them with `try_recv` when it asks (`drain`, `pop`, `len`): for a fixed-rate loop that reads
+    once per tick (the wall clock), one wake-up per tick instead of one more per message and
+    its GIL hand-off (bench/README.md, "Issue 15, session 6"). The channel blocks Zenoh's
+    receive thread when full instead of dropping (`dropped` stays 0): `maxlen` must cover what
+    arrives between two reads (the default, 100 000, is 100 s at 1 kHz). `wait`/`get` poll
+    there (sleeps of `POLL_S`; zenoh 1.10 has no `recv` with a timeout, and a blocked `recv`
+    cannot be undeclared): correct, but for blocking waits prefer the callback kinds. One
+    reading thread only; `wakeup` cannot be used with it (nothing runs on arrival).
     """
+
+    #: the pull kind's wait/get poll period
+    POLL_S: Final = 0.0005
 
     def __init__(
         self,
@@ -407,16 +421,28 @@ class Mailbox:
         maxlen: int | None = 100_000,
         wakeup: threading.Event | None = None,
         direct: bool = False,
+        pull: bool = False,
     ) -> None:
         self.key = key
-        self._q: deque[bytes] = deque(maxlen=maxlen)
         self._cond = threading.Condition()
         self._wakeup = wakeup
         self._closed = False
         self.received = 0
         self.dropped = 0
-        handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct \
-            else self._on_sample
+        self.pull = pull
+        handler: Any
+        if pull:
+            if wakeup is not None or direct:
+                raise ValueError("Mailbox(pull=True) runs nothing on arrival: no wakeup, "
+                                 "no direct callback")
+            # what was taken from the channel and not yet handed out (pop takes one at a
+            # time); unbounded here: the channel's capacity bounds what comes in
+            self._q: deque[bytes] = deque()
+            handler = zenoh.handlers.FifoChannel(100_000 if maxlen is None else maxlen)
+        else:
+            self._q = deque(maxlen=maxlen)
+            handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct \
+                else self._on_sample
         self._sub: Any = session.declare_subscriber(key, handler)
 
     def _on_sample(self, sample: Any) -> None:
@@ -432,14 +458,42 @@ class Mailbox:
         if self._wakeup is not None:
             self._wakeup.set()
 
+    def _pull(self, limit: int = -1) -> None:
+        """Pull kind: move what the channel holds (at most `limit`; -1: all) into the queue."""
+        if self._closed:
+            return
+        q, recv = self._q, self._sub.try_recv
+        n = 0
+        try:
+            while n != limit:
+                sample = recv()
+                if sample is None:
+                    break
+                q.append(sample.payload.to_bytes())
+                n += 1
+        except zenoh.ZError:  # undeclared by close() on another thread: nothing more comes
+            pass
+        self.received += n
+
     def __len__(self) -> int:
+        if self.pull:
+            self._pull()
         return len(self._q)
 
     def pop(self) -> bytes | None:
+        if self.pull:
+            if not self._q:
+                self._pull(1)
+            return self._q.popleft() if self._q else None
         with self._cond:
             return self._q.popleft() if self._q else None
 
     def drain(self) -> list[bytes]:
+        if self.pull:
+            self._pull()
+            out = list(self._q)
+            self._q.clear()
+            return out
         with self._cond:
             out = list(self._q)
             self._q.clear()
@@ -447,6 +501,15 @@ class Mailbox:
 
     def wait(self, timeout: float) -> bool:
         """Block until a payload is queued (True), or the timeout passes / close (False)."""
+        if self.pull:
+            deadline = time.monotonic() + timeout
+            while True:
+                if len(self) or self._closed:
+                    return bool(self._q)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                time.sleep(min(left, self.POLL_S))
         with self._cond:
             if not self._q and not self._closed:
                 self._cond.wait_for(lambda: bool(self._q) or self._closed, timeout)
@@ -454,6 +517,8 @@ class Mailbox:
 
     def get(self, timeout: float) -> bytes | None:
         """The next payload, waiting at most `timeout` seconds."""
+        if self.pull:
+            return self.pop() if self.wait(timeout) else None
         deadline = time.monotonic() + timeout
         with self._cond:
             while not self._q and not self._closed:

@@ -132,9 +132,15 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
         agent = make_agent(plan, rb)
         closers: list[Any] = []
         try:
-            # the samples' callback on Zenoh's receive thread: one thread wake-up less per
-            # message (this loop releases the GIL often: sys.setswitchinterval in site_main)
-            rx = link.Mailbox(ses, keys.rx(direction_in(role)), direct=True)
+            # Wall: the samples stay in Zenoh's channel until the tick takes them (no Python
+            # on arrival: one wake-up per tick, bench/README.md "Issue 15, session 6").
+            # Lockstep blocks on them: the callback on Zenoh's receive thread wakes the loop
+            # at once (this loop releases the GIL often: sys.setswitchinterval in site_main).
+            # The clock is the scenario's, which the middleman's start repeats; a site whose
+            # start says otherwise still runs right (a pull mailbox's wait polls).
+            rx = link.Mailbox(ses, keys.rx(direction_in(role)), pull=True) \
+                if sc.run.clock == "wall" else \
+                link.Mailbox(ses, keys.rx(direction_in(role)), direct=True)
             closers.append(rx)
             ctl = link.Mailbox(ses, keys.start)
             closers.append(ctl)
