@@ -11,6 +11,13 @@ hand the rows to the clock's way out:
   `seq * dt_s`.
 - wall (`WallOut`): each copy as a one-row `delivers` at `t0 + t_send + d`, by the release
   thread; a copy already late is counted (`late_on_arrival`) and released at once.
+
+Where the receive path runs: on Zenoh's receive thread as each message arrives (`Listener`),
+or, in wall time when every delay of the direction is at least the middleman's
+`PULL_MIN_DELAY_S`, on the release thread, which takes what waits in Zenoh's channel (`poll`).
+The same path either way, in arrival order: the seeded decisions do not depend on it. On the
+pull path `t_recv` (records, `future_time`, `late_on_arrival`) is when the release thread took
+the message, at most a poll period and a release after it arrived.
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ class DirectionLink:
         n_dof: int | None,
         lockstep: bool,
         future_tolerance_s: float,
+        pull_min_delay_s: float | None = None,
     ) -> None:
         self.direction = direction
         self.src = sender(direction)
@@ -72,11 +80,23 @@ class DirectionLink:
         # Samples are handled on Zenoh's receive thread as they arrive (decided, then published
         # or scheduled): no queue and no wakeup of the main thread per message. Before the run
         # starts they are held, and handled in arrival order once it has (`begin`).
+        # Pull (wall, when every copy's delay is at least `pull_min_delay_s`, which leaves time
+        # to decide later): they wait in Zenoh's channel instead and the release thread takes
+        # them (`poll`) between its releases: no Python on Zenoh's receive thread, no GIL
+        # hand-off per message.
         self.timeline: Timeline | None = None  # set by the middleman when benchmarking
         self._lock = threading.Lock()
         self._started = False
         self._early: list[bytes] = []
-        self.listener = link.Listener(session, keys.tx(direction), self._handle)
+        pull = (not lockstep and pull_min_delay_s is not None
+                and self.channel.min_delay_s >= pull_min_delay_s)
+        self.pull = pull
+        self.listener: link.Listener | None = None
+        self.mailbox: link.Mailbox | None = None
+        if pull:
+            self.mailbox = link.Mailbox(session, keys.tx(direction), pull=True)
+        else:
+            self.listener = link.Listener(session, keys.tx(direction), self._handle)
 
     def _handle(self, buf: bytes) -> None:
         tl = self.timeline
@@ -97,6 +117,14 @@ class DirectionLink:
             early, self._early = self._early, []
             for buf in early:
                 self.receive(buf)
+        # pull: what came before the start waits in the channel; the first poll takes it
+
+    def poll(self) -> None:
+        """Pull path: handle every sample waiting in the channel, in arrival order."""
+        with self._lock:
+            if self._started and self.mailbox is not None:
+                for buf in self.mailbox.drain():
+                    self.receive(buf)
 
     def receive(self, buf: bytes) -> None:
         """The one receive path: decode, admit, decide and forward one `samples` message."""
@@ -125,8 +153,14 @@ class DirectionLink:
         self.records.add_reject(reason)
 
     def stop_receiving(self) -> None:
-        self.listener.close()
+        if self.listener is not None:
+            self.listener.close()
         with self._lock:  # a sample being handled finishes first; later ones are dropped
+            if self.mailbox is not None:
+                if self._started:  # what had arrived is counted, as on the callback path
+                    for buf in self.mailbox.drain():
+                        self.receive(buf)
+                self.mailbox.close()
             self._started = False
 
     @property
@@ -134,7 +168,11 @@ class DirectionLink:
         return self.inbox.newest.get(self.src, -1)
 
     def close(self) -> None:
-        self.listener.close()
+        if self.listener is not None:
+            self.listener.close()
+        if self.mailbox is not None:
+            with self._lock:
+                self.mailbox.close()
         self.pub_rx.close()
         self.pub_net.close()
 

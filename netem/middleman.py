@@ -12,9 +12,13 @@ Protocol (keys in `teleop.net.link.Keys`):
    as `delivers`: in lockstep at once, one message per batch with release ticks and the
    horizon; in wall time each copy at its release time by the release thread (a Condition wait
    with the timer slack lowered to 1 ns, then a short adaptive spin of at most `spin_s`; FACTS:
-   asyncio timers are ~1 ms coarse). This happens on Zenoh's receive thread as the message
-   arrives (`link.Listener`): no queue and no hand-over to the main thread per message. Before
-   any sample a site may assume `horizon = min_ticks - 1`.
+   asyncio timers are ~1 ms coarse). In lockstep (and in wall time for a delay under
+   `PULL_MIN_DELAY_S`) this happens on Zenoh's receive thread as the message arrives
+   (`link.Listener`): no queue and no hand-over to the main thread per message. In wall time
+   otherwise the samples wait in Zenoh's channel and the release thread takes them after each
+   release and at least every `pull_poll_s` (no Python on Zenoh's thread, no GIL hand-off per
+   message; bench/README.md "Issue 15, session 6"). Before any sample a site may assume
+   `horizon = min_ticks - 1`.
 5. Record batches go out on `net/<dir>` every `batch_period_s`; at the end, a final `netstats`.
 6. Exit on a valid `ctl/stop`, on the stop flag (SIGTERM), or when the sites' tokens are gone:
    0 when both sites sent all `n_ticks` samples (or stop came), 3 (peer lost) when a site
@@ -48,6 +52,19 @@ log = logging.getLogger("netem")
 
 EXIT_OK = 0
 EXIT_PEER_LOST = PeerLost.exit_code
+
+
+#: wall: the release thread takes the samples itself (no Python on Zenoh's receive thread)
+#: when the smallest delay any copy can get is at least this; a copy's decision may then come
+#: up to a poll period after its arrival and still before it is due
+PULL_MIN_DELAY_S = 2e-3
+PULL_POLL_MAX_S = 1e-3
+
+
+def pull_poll_s(min_delay_s: float) -> float:
+    """How often the release thread must take the samples of channels whose smallest delay is
+    `min_delay_s` (>= PULL_MIN_DELAY_S): a quarter of it, at most 1 ms."""
+    return min(PULL_POLL_MAX_S, min_delay_s / 4)
 
 
 def run_middleman(
@@ -172,11 +189,17 @@ class _Middleman:
         )
         self.dirs: dict[Direction, DirectionLink] = {}
         for d in DIRECTIONS:
+            # wall: the release thread takes a direction's samples itself when every copy's
+            # delay leaves it the time to (PULL_MIN_DELAY_S); else each is handled on Zenoh's
+            # receive thread as it arrives
             self.dirs[d] = self._own(
                 DirectionLink(d, specs[d], seed, session=session, keys=keys, run_id=run_id,
                               token=token, n_dof=n_dof, lockstep=lockstep,
-                              future_tolerance_s=future_tolerance_s)
+                              future_tolerance_s=future_tolerance_s,
+                              pull_min_delay_s=PULL_MIN_DELAY_S)
             )
+        pulled = [d.channel.min_delay_s for d in self.dirs.values() if d.pull]
+        self.poll_s = pull_poll_s(min(pulled)) if pulled else None
         self.timeline = timeline("netem")  # bench/lockstep_timeline.py (off by default)
         if self.timeline.enabled:
             for dd in self.dirs.values():
@@ -184,7 +207,10 @@ class _Middleman:
         self.token_alive = self._own(link.Token(session, keys.alive("netem")))
         self.release: ReleaseThread | None = None
         if not lockstep:
-            self.release = ReleaseThread(self._publish_rx, self._on_release, spin_s=spin_s)
+            self.release = ReleaseThread(
+                self._publish_rx, self._on_release, spin_s=spin_s,
+                poll=self._poll_samples if self.poll_s is not None else None,
+                poll_s=self.poll_s or 1e-3)
 
     def _own(self, obj: Any) -> Any:
         self._closers.append(obj.close)
@@ -200,6 +226,10 @@ class _Middleman:
         self._closers.clear()
 
     # -- plumbing used by the release thread --------------------------------------------------
+
+    def _poll_samples(self) -> None:
+        for d in self.dirs.values():
+            d.poll()
 
     def _publish_rx(self, direction: Direction, payload: bytes) -> None:
         self.dirs[direction].pub_rx.put(payload)
@@ -325,7 +355,7 @@ class _Middleman:
             if self.release is not None and self.release.error is not None:
                 raise RuntimeError("release thread failed") from self.release.error
             for d in self.dirs.values():
-                if d.listener.error is not None:
+                if d.listener is not None and d.listener.error is not None:
                     raise RuntimeError(f"{d.direction}: handling a sample failed "
                                        f"({d.listener.errors} times)") from d.listener.error
             now = time.monotonic()
@@ -418,6 +448,9 @@ class _Middleman:
                 cpu_s=cpu_s,
                 release_thread_cpu_s=self.release.cpu_s if self.release else 0.0,
                 released_inline=self.release.inline if self.release else 0,
+                # the release thread took this direction's samples from Zenoh's channel
+                # (wall, delay >= PULL_MIN_DELAY_S) instead of a callback on Zenoh's thread
+                pulled=d.pull,
             )
             with contextlib.suppress(Exception):
                 d.pub_net.put(

@@ -52,10 +52,16 @@ class ReleaseThread(threading.Thread):
         on_release: Callable[[Direction, int, float, float], None],
         *,
         spin_s: float = 200e-6,
+        poll: Callable[[], None] | None = None,
+        poll_s: float = 1e-3,
     ) -> None:
         super().__init__(name="netem-release", daemon=True)
         self._publish = publish
         self._on_release = on_release
+        # `poll`: called by this thread after every wake-up and at least every `poll_s`; it
+        # takes the samples that arrived (the middleman's pull path) and schedules their copies
+        self._poll = poll
+        self.poll_s = poll_s
         self.spin = AdaptiveSpin(spin_s)
         self._heap: list[_Due] = []
         self._cond = threading.Condition()
@@ -114,21 +120,40 @@ class ReleaseThread(threading.Thread):
 
     def _loop(self) -> None:
         spin = self.spin
+        poll = self._poll
+        poll_ns = round(self.poll_s * 1e9)
+        idle_s = 0.1 if poll is None else self.poll_s
+        next_poll = 0
         while True:
+            if poll is not None:
+                poll()
+                next_poll = time.monotonic_ns() + poll_ns
             with self._cond:
                 while not self._stopping:
                     if not self._heap:
-                        self._cond.wait(0.1)
-                        continue
-                    left = self._heap[0].release_ns - time.monotonic_ns()
+                        self._cond.wait(idle_s)
+                        if poll is None:
+                            continue
+                        break  # time to poll
+                    now = time.monotonic_ns()
+                    left = self._heap[0].release_ns - now
                     if left <= spin.ns:
                         break
                     wake = self._heap[0].release_ns - spin.ns
+                    if poll is not None and next_poll < wake:
+                        # the next poll comes before the next release: wait for that only
+                        # (no oversleep to learn from: the spin is tuned on release waits)
+                        self._cond.wait(max(next_poll - now, 0) / 1e9)
+                        if time.monotonic_ns() >= next_poll:
+                            break
+                        continue
                     # woken early by a new earliest release: no oversleep to learn from
                     if not self._cond.wait((left - spin.ns) / 1e9):
                         spin.observe(time.monotonic_ns() - wake)
                 if self._stopping:
                     return
+                if not self._heap or self._heap[0].release_ns - time.monotonic_ns() > spin.ns:
+                    continue  # woken to poll, nothing due yet
                 due_ns = self._heap[0].release_ns
             while time.monotonic_ns() < due_ns:
                 pass

@@ -209,6 +209,7 @@ def test_lockstep_release_ticks_and_horizon(tmp_path: Path) -> None:
         assert stats[d]["rejected_total"] == 0
         assert stats[d]["lost"] + stats[d]["delivered"] == n
         assert stats[d]["delay_s"]["max"] <= stats[d]["cap_s"]
+        assert stats[d]["pulled"] is False  # lockstep answers each message as it arrives
     assert stats["slave_to_master"]["reordered"] == 0  # fifo
 
 
@@ -261,14 +262,17 @@ model = "constant"
 delay_s = 0.02
 
 [network.slave_to_master]
-delay_s = 0.01
+delay_s = 0.0015
 """
 
 
 def test_wall_constant_delay(tmp_path: Path) -> None:
+    """Both receive paths in one run: master -> slave (20 ms) is taken by the release thread
+    from Zenoh's channel (pulled), slave -> master (1.5 ms, under PULL_MIN_DELAY_S) on Zenoh's
+    thread as each sample arrives."""
     n = 400
     dt = 0.001
-    expected = {"master_to_slave": 0.02, "slave_to_master": 0.01}
+    expected = {"master_to_slave": 0.02, "slave_to_master": 0.0015}
     keys = link.Keys(RUN)
     arrivals: dict[Direction, list[tuple[int, int, float]]] = {d: [] for d in DIRECTIONS}
     stop_rx = threading.Event()
@@ -333,6 +337,9 @@ def test_wall_constant_delay(tmp_path: Path) -> None:
         assert min(err) > -0.0005
         assert med < 0.25 and p90 < 1.0
         assert stats[d]["lost"] == 0 and stats[d]["released"] == n
+        assert stats[d]["received"] == n and stats[d]["rejected_total"] == 0
+    assert stats["master_to_slave"]["pulled"] is True
+    assert stats["slave_to_master"]["pulled"] is False
 
 
 def test_peer_lost_exit_code(tmp_path: Path) -> None:
@@ -479,3 +486,53 @@ def test_the_release_thread_without_spin_never_busy_waits(
     # --realtime: the middleman's release thread at SCHED_FIFO sleeps to the release itself
     assert _release_clock_reads(monkeypatch, 0.0) < 20
     assert _release_clock_reads(monkeypatch, 0.005) > 100  # a 5 ms spin reads it thousands
+
+
+def test_pull_poll_period() -> None:
+    from netem.middleman import PULL_MIN_DELAY_S, PULL_POLL_MAX_S, pull_poll_s
+
+    # a quarter of the smallest delay, at most 1 ms: a sample taken a poll period after it
+    # arrived is decided well before its earliest release
+    assert pull_poll_s(PULL_MIN_DELAY_S) == PULL_MIN_DELAY_S / 4 < PULL_MIN_DELAY_S
+    assert pull_poll_s(0.005) == PULL_POLL_MAX_S == 0.001
+
+
+def test_release_thread_polls_while_idle_and_releases_what_the_poll_schedules() -> None:
+    """The pull path's release thread: it calls `poll` with nothing queued (so samples are taken
+    without any wake-up from outside), releases the copies a poll schedules in release order
+    (an already due one at once), and stops."""
+    import threading
+    import time as real_time
+
+    from netem import release as rel
+
+    released: list[tuple[str, bytes]] = []
+    done = threading.Event()
+    polls = [0]
+    th: rel.ReleaseThread
+
+    def publish(d: str, p: bytes) -> None:
+        released.append((d, p))
+        if len(released) == 3:
+            done.set()
+
+    def poll() -> None:
+        polls[0] += 1
+        if polls[0] == 5:  # the fifth poll "finds" three samples
+            now = real_time.monotonic_ns()
+            th.schedule(now + 30_000_000, "master_to_slave", 2, b"late")
+            th.schedule(now + 10_000_000, "master_to_slave", 1, b"soon")
+            th.schedule(now - 1_000_000, "slave_to_master", 7, b"due")
+
+    th = rel.ReleaseThread(publish, lambda *a: None, spin_s=0.0, poll=poll, poll_s=0.002)
+    th.start()
+    try:
+        assert done.wait(10.0)
+    finally:
+        th.stop()
+        th.join(5.0)
+    assert not th.is_alive() and th.error is None
+    assert released == [("slave_to_master", b"due"), ("master_to_slave", b"soon"),
+                        ("master_to_slave", b"late")]
+    assert th.inline == 1  # the due copy, published by the polling thread itself
+    assert polls[0] >= 5
