@@ -1,18 +1,20 @@
-"""A/B of two source trees with `wall.py`: this tree against another one (a base revision),
-round by round, interleaved (ABBA), each round one `wall.py --reps 1` from each tree.
+"""A/B of source trees with `wall.py`: this tree against others (base revisions), round by
+round, interleaved (ABBA..., the order reversed every other round), each round one
+`wall.py --reps 1` from each tree.
 
     git archive BASE | tar -x -C /tmp/base        # the tree to compare against (never a worktree
                                                    # someone else works in)
-    python bench/ab_trees.py --base /tmp/base [--rounds 4] -- --duration 10 \
+    python bench/ab_trees.py --base /tmp/base[,/tmp/step1] [--rounds 4] -- --duration 10 \
         --realtime off,on --recording off --scenario scenarios/demo.toml
 
 Each `wall.py` runs with the tree's directory as its working directory, so that it and the
 processes it starts (`python -m netem` / `master_site` / `slave_site`: the working directory
 comes first on their path) import that tree's code; the venv is this one (the same packages).
 Prints, per mode and tree, the medians over the rounds of what the issue's CPU goal needs: CPU
-per tick of each process and of its threads grouped by kind (`rx-*`, `tx-*`, ...), misses,
-period p99, the middleman's lateness; and the ratios B / A of the medians and the median of the
-paired ratios (same round). A = the base tree, B = this tree.
+per tick of each process and of its threads grouped by kind (`rx-*`, `tx-*`, ...; a Python
+thread is `python`, the main one `python-main`), misses, period p99, the middleman's lateness;
+and the ratios X / A of the medians and the median of the paired ratios (same round). A, B, ...
+are the `--base` trees in order; the last one is this tree.
 """
 
 from __future__ import annotations
@@ -68,23 +70,28 @@ def figures(raw: dict[str, Any]) -> dict[str, dict[str, float]]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--base", required=True, help="the source tree A (B is this one)")
+    ap.add_argument("--base", required=True,
+                    help="the source trees to compare, comma-separated (A, B, ...; this tree "
+                         "comes last)")
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--json", help="write the figures of every round here")
     ap.add_argument("wall_args", nargs=argparse.REMAINDER,
                     help="after --: the arguments of every wall.py (--reps is always 1)")
     a = ap.parse_args(argv)
     wall_args = [x for x in a.wall_args if x != "--"]
-    trees = {"A": Path(a.base).resolve(), "B": ROOT}
+    paths = [Path(x).resolve() for x in a.base.split(",")] + [ROOT]
+    names = [chr(ord("A") + i) for i in range(len(paths))]
+    trees = dict(zip(names, paths, strict=True))
     for t in trees.values():
         if not (t / "bench" / "wall.py").is_file():
             ap.error(f"{t}: no bench/wall.py")
-    print_machine(f"A/B of source trees with wall.py: A = {trees['A']}, B = {trees['B']}")
+    print_machine("A/B of source trees with wall.py: "
+                  + ", ".join(f"{k} = {v}" for k, v in trees.items()))
     tmp = Path(tempfile.mkdtemp(prefix="bench-ab-"))
-    got: dict[str, list[dict[str, dict[str, float]]]] = {"A": [], "B": []}
+    got: dict[str, list[dict[str, dict[str, float]]]] = {k: [] for k in names}
     loads: list[float] = []
     for i in range(a.rounds):
-        for tree in ("AB" if i % 2 == 0 else "BA"):
+        for tree in (names if i % 2 == 0 else names[::-1]):
             out = tmp / f"r{i}{tree}.json"
             loads.append(os.getloadavg()[0])
             cmd = [sys.executable, str(trees[tree] / "bench" / "wall.py"), *wall_args,
@@ -99,21 +106,27 @@ def main(argv: list[str] | None = None) -> int:
             got[tree].append(figures(json.loads(out.read_text())))
             print(f"  round {i} tree {tree}: load {loads[-1]:.2f}", file=sys.stderr)
     rows = []
-    for label in got["A"][0]:
-        keys = sorted(set(got["A"][0][label]) | set(got["B"][0][label]))
+    first = got["A"]
+    for label in first[0]:
+        keys = sorted({k for t in names for k in got[t][0][label]})
         for k in keys:
-            va = [r[label].get(k, 0.0) for r in got["A"]]
-            vb = [r[label].get(k, 0.0) for r in got["B"]]
-            ma, mb = median(va), median(vb)
-            paired = median([b / x for x, b in zip(va, vb, strict=True) if x]) if any(va) \
-                else float("nan")
-            rows.append([label, k, f"{ma:.3g}", f"{mb:.3g}",
-                         f"{mb / ma:.2f}" if ma else "-", f"{paired:.2f}",
-                         " ".join(f"{x:.3g}" for x in va), " ".join(f"{x:.3g}" for x in vb)])
-    print(f"\nmedians of {a.rounds} rounds (ABBA), load at the starts "
-          f"{min(loads):.2f}-{max(loads):.2f}")
-    print(table(["mode", "figure", "A", "B", "B/A", "paired B/A", "A runs", "B runs"], rows))
-    save_json(a.json, {"A": got["A"], "B": got["B"], "loads": loads,
+            vals = {t: [r[label].get(k, 0.0) for r in got[t]] for t in names}
+            meds = {t: median(v) for t, v in vals.items()}
+            row = [label, k, *(f"{meds[t]:.3g}" for t in names)]
+            for t in names[1:]:
+                paired = [b / x for x, b in zip(vals["A"], vals[t], strict=True) if x]
+                row.append(f"{meds[t] / meds['A']:.2f}" if meds["A"] else "-")
+                row.append(f"{median(paired):.2f}" if paired else "-")
+            row.extend(" ".join(f"{x:.3g}" for x in vals[t]) for t in names)
+            rows.append(row)
+    print(f"\nmedians of {a.rounds} rounds (the order reversed every other round), load at the "
+          f"starts {min(loads):.2f}-{max(loads):.2f}")
+    heads = ["mode", "figure", *names]
+    for t in names[1:]:
+        heads += [f"{t}/A", f"paired {t}/A"]
+    heads += [f"{t} runs" for t in names]
+    print(table(heads, rows))
+    save_json(a.json, {"runs": got, "loads": loads,
                        "trees": {k: str(v) for k, v in trees.items()}})
     return 0
 
