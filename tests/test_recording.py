@@ -163,6 +163,21 @@ def test_net_records(rrd: Path) -> None:
         "received": 1500, "lost": 150, "duplicated": 60, "reordered": 0, "rejected": 4}
 
 
+def test_wall_net_records_count_reordering_by_release_time(tmp_path: Path) -> None:
+    """Wall records: a copy leaves at send time + delay. Two messages taken at one instant
+    (the middleman's pull path) whose delay shrinks by less than their send times differ are
+    in order; a delay that shrinks by more is a reordering."""
+    path = tmp_path / "wall-net.rrd"
+    rec = wire.NetRecords(
+        direction="master_to_slave", seq=[0, 1, 2, 3], t_send_s=[0.0, 1e-3, 2e-3, 3e-3],
+        t_recv_s=[5e-3] * 4, delays_s=[[0.021], [0.0205], [0.025], [0.020]],
+        release_tick=None, released_seq=[], lateness_s=[], rejected={})
+    with Recorder(save=path, run_id="wall-net", role="test", out=io.StringIO()) as r:
+        r.log_net_records("master_to_slave", rec, dt_s=1e-3)
+    assert read_recording(path).net_counts["master_to_slave"] == {
+        "received": 4, "lost": 0, "duplicated": 0, "reordered": 1, "rejected": 0}
+
+
 def test_partial_recording_is_reported(tmp_path: Path, plan: Plan, view: JointView) -> None:
     path = tmp_path / "partial.rrd"
     with Recorder(save=path, run_id="partial", out=io.StringIO()) as rec:

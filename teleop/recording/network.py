@@ -87,8 +87,11 @@ class NetLog:
                 continue
             if len(d) > 1:
                 st.duplicated += 1
+            # a copy leaves at its release tick (lockstep) or at send time + delay (wall, as
+            # the middleman schedules it): not at arrival + delay, since the middleman may take
+            # a message up to a poll period after it arrived (netem.direction, pull path)
             pts = [float(x) for x in rts[i]] if rts is not None and rts[i] else \
-                [records.t_recv_s[i] + x for x in d]
+                [records.t_send_s[i] + x for x in d]
             if min(pts) < st.max_release:
                 st.reordered += 1
             st.max_release = max(st.max_release, max(pts))
