@@ -59,6 +59,8 @@ def figures(raw: dict[str, Any]) -> dict[str, dict[str, float]]:
         f["netem cpu us/tick"] = n["cpu_us_tick"]
         f["netem late p99 us"] = n["late_p99_us"]
         f["netem late p50 us"] = n["late_p50_us"]
+        f["netem late on arrival %"] = n["late_on_arrival_pct"]
+        f["netem cap violations"] = n["cap_violations"]
         for proc, threads in r["threads_us_tick"][0].items():
             for k, v in kinds(threads).items():
                 if v >= 1.0:
