@@ -11,7 +11,10 @@ Measured side by side, interleaved, medians of the repetitions (CPU of the whole
      calling thread and of the whole process per put;
   4. a 1 kHz loop that receives one 200 B message and publishes one per tick (Zenoh, loopback,
      a peer process publishing at 1 kHz) and does no work: CPU per tick. A wall-clock site does
-     this plus its control step; the middleman does it twice per millisecond.
+     this plus its control step; the middleman does it twice per millisecond. Received by a
+     callback on Zenoh's thread (how a site read before issue 15, session 6);
+  5. the same loop taking the message from Zenoh's channel at the tick (`FifoChannel`,
+     `try_recv`; no Python on Zenoh's thread): how a wall site reads now (`link.Mailbox` pull).
 
 ``--realtime off,on``: the same figures at SCHED_OTHER and at SCHED_FIFO (this process and its
 peer at the sites' priority, under RLIMIT_RTTIME: ``teleop.realtime``, as ``teleop run
@@ -22,6 +25,7 @@ the floor to hold a ``--realtime`` run's CPU per tick against.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -142,10 +146,33 @@ def zenoh_figures(n: int, fifo: bool = False) -> dict[str, float]:
                 pub.put(payload)
             out["1 kHz loop, 1 in + 1 out, no work: process"] = (_cpu_s() - c0) / n * 1e6
             out["messages received per tick"] = (got[0] - g0) / n
+            # 5. the same loop taking the sample from Zenoh's channel at the tick (no Python on
+            # Zenoh's thread: how a wall site reads since issue 15 session 6, link.Mailbox pull)
+            sub.undeclare()
+            sub = ses.declare_subscriber("wakeup/down", zenoh.handlers.FifoChannel(100_000))
+            time.sleep(0.05)
+            while sub.try_recv() is not None:  # what queued while it was declared
+                pass
+            pulled = 0
+            t0 = time.monotonic_ns()
+            c0 = _cpu_s()
+            for k in range(n):
+                due = t0 + k * 1_000_000
+                left = due - time.monotonic_ns()
+                if left > 0:
+                    time.sleep(left / 1e9)
+                while (smp := sub.try_recv()) is not None:
+                    smp.payload.to_bytes()
+                    pulled += 1
+                pub.put(payload)
+            out["1 kHz loop, 1 pulled at the tick + 1 out, no work: process"] = \
+                (_cpu_s() - c0) / n * 1e6
+            out["messages pulled per tick"] = pulled / n
         finally:
             peer.terminate()
             peer.wait(10.0)
-            sub.undeclare()
+            with contextlib.suppress(Exception):
+                sub.undeclare()
             pub.undeclare()
     return out
 
@@ -240,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                     " / ".join(f"{r[k]:.1f}" for r in runs[m])]
         rows.append(row)
     print(f"\n{a.ticks} iterations per figure, median of {a.reps} interleaved repetitions "
-          "(us of CPU; the last row is a count)")
+          "(us of CPU; the rows 'messages ... per tick' are counts)")
     head = ["figure"]
     for m in modes:
         tag = "" if modes == ["off"] else (" (FIFO)" if m == "on" else " (OTHER)")
