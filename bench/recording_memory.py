@@ -10,7 +10,7 @@ messages, as the middleman reports them), the ticks shifted on each round. What 
 
 - ``coalescing``: ``file`` is what a file-only recorder does (batches held for
   ``FILE_COALESCE_TICKS``, the middleman's records with them); ``live`` is what it does when a
-  viewer is fed too (``COALESCE_TICKS``: ~20x more chunks); ``nofooter`` is ``file`` with
+  viewer is fed too (``COALESCE_TICKS``: 10x more chunks); ``nofooter`` is ``file`` with
   Rerun's ``FileSink(write_footer=False)`` (the SDK keeps the footer's manifest in memory until
   the file is closed: what is left without it is not the footer's).
 

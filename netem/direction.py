@@ -22,6 +22,7 @@ the message, at most a poll period and a release after it arrived.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, Protocol
@@ -33,6 +34,8 @@ from teleop.net import link, samples, wire
 from teleop.net.netconfig import ChannelSpec
 from teleop.net.roles import Direction, sender
 from teleop.net.timeline import Timeline
+
+log = logging.getLogger("netem")
 
 
 class Way(Protocol):
@@ -158,8 +161,12 @@ class DirectionLink:
         with self._lock:  # a sample being handled finishes first; later ones are dropped
             if self.mailbox is not None:
                 if self._started:  # what had arrived is counted, as on the callback path
-                    for buf in self.mailbox.drain():
-                        self.receive(buf)
+                    try:
+                        for buf in self.mailbox.drain():
+                            self.receive(buf)
+                    except Exception:  # the release thread's own failure, said already:
+                        log.exception("%s: the samples left at stop could not be handled",
+                                      self.direction)  # the final netstats still go out
                 self.mailbox.close()
             self._started = False
 

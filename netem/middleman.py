@@ -462,7 +462,7 @@ class _Middleman:
             own = body["release_jitter_s"]
             log.info(
                 "%s: received %d, lost %d, duplicated %d, reordered %d, rejected %d, "
-                "late on arrival %d, lateness p50 %s p99 %s (release thread p50 %s p99 %s)",
+                "late on arrival %d, lateness p50 %s p99 %s (release thread p50 %s p99 %s)%s",
                 name,
                 body["received"],
                 body["lost"],
@@ -474,6 +474,7 @@ class _Middleman:
                 _us(lat.get("p99")),
                 _us(own.get("p50")),
                 _us(own.get("p99")),
+                "; samples taken by the release thread" if d.pull else "",
             )
             self.last_stats[name] = body
 

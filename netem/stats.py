@@ -3,14 +3,13 @@ per-message records sent every batch period (`netrec`)."""
 
 from __future__ import annotations
 
-import math
 import threading
 from collections import Counter
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from teleop.net import wire
+from teleop.net.counts import ReleaseCounts
 from teleop.net.roles import Direction
 from teleop.observe.running import Running
 
@@ -32,17 +31,13 @@ def _quantiles(r: Running) -> dict[str, float | int]:
 
 
 @dataclass
-class DirectionStats:
-    """Totals of one direction (pure bookkeeping; `summary()` is the final netstats body)."""
+class DirectionStats(ReleaseCounts):
+    """Totals of one direction (pure bookkeeping; `summary()` is the final netstats body). Lost,
+    delivered, copies, duplicated, reordered: `ReleaseCounts.decided`, the one rule."""
 
     received: int = 0  # valid samples from the sending site
     rejected: Counter[str] = field(default_factory=Counter)
-    lost: int = 0
-    delivered: int = 0  # messages with at least one copy
-    copies: int = 0  # copies scheduled
     released: int = 0  # copies actually published
-    duplicated: int = 0
-    reordered: int = 0  # messages released before an earlier one
     late_on_arrival: int = 0  # wall: the release time had passed when the sample arrived
     undelivered_at_stop: int = 0
     # running statistics, not lists: memory bounded whatever the run's length (issue 14)
@@ -50,20 +45,6 @@ class DirectionStats:
     lateness_s: Running = field(default_factory=Running)  # wall: actual - scheduled release
     # wall: actual release - max(scheduled release, arrival): the release thread's own lateness
     release_jitter_s: Running = field(default_factory=Running)
-    _max_release: float = -math.inf
-
-    def decided(self, release_points: Sequence[float]) -> None:
-        """Account one message whose copies are released at `release_points` (s or ticks)."""
-        if not release_points:
-            self.lost += 1
-            return
-        self.delivered += 1
-        self.copies += len(release_points)
-        if len(release_points) > 1:
-            self.duplicated += 1
-        if min(release_points) < self._max_release:
-            self.reordered += 1
-        self._max_release = max(self._max_release, max(release_points))
 
     def summary(self) -> dict[str, Any]:
         return {

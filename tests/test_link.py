@@ -190,7 +190,15 @@ def test_helpers_in_one_process() -> None:
                 assert abs(off.offset_ns) < 5_000_000  # one host: one monotonic clock
                 assert sync.served >= 1
                 # close() is idempotent and wakes a blocked waiter
-                t = threading.Thread(target=mb.get, args=(10.0,))
+                errors: list[BaseException] = []
+
+                def waiter() -> None:
+                    try:
+                        mb.get(10.0)
+                    except BaseException as e:  # noqa: BLE001 - what the test looks for
+                        errors.append(e)
+
+                t = threading.Thread(target=waiter)
                 t.start()
                 time.sleep(0.05)
                 t0 = time.monotonic()
@@ -198,6 +206,7 @@ def test_helpers_in_one_process() -> None:
                 mb.close()
                 t.join(2.0)
                 assert not t.is_alive() and time.monotonic() - t0 < 1.0
+                assert errors == []
                 tok.close()
                 assert watch.wait_gone(keys.alive("master"), 5.0)
                 assert keys.alive("master") in watch.lost
@@ -279,6 +288,8 @@ def test_pull_mailbox_takes_samples_from_zenohs_channel_on_the_readers_thread() 
                 link.open_session([], eps, mode="client") as b:
             with pytest.raises(ValueError):
                 link.Mailbox(b, keys.m2s_rx, pull=True, wakeup=threading.Event())
+            with pytest.raises(ValueError):  # its channel is bounded
+                link.Mailbox(b, keys.m2s_rx, pull=True, maxlen=None)
             mb = link.Mailbox(b, keys.m2s_rx, pull=True)
             try:
                 with link.Publisher(a, keys.m2s_rx) as pub:
@@ -306,7 +317,15 @@ def test_pull_mailbox_takes_samples_from_zenohs_channel_on_the_readers_thread() 
                     assert mb.received == 305
                 # close() from another thread ends a wait at once and is idempotent; what
                 # comes after is nothing, never an exception
-                t = threading.Thread(target=mb.get, args=(10.0,))
+                errors: list[BaseException] = []
+
+                def waiter() -> None:
+                    try:
+                        mb.get(10.0)
+                    except BaseException as e:  # noqa: BLE001 - what the test looks for
+                        errors.append(e)
+
+                t = threading.Thread(target=waiter)
                 t.start()
                 time.sleep(0.05)
                 t0 = time.monotonic()
@@ -314,6 +333,43 @@ def test_pull_mailbox_takes_samples_from_zenohs_channel_on_the_readers_thread() 
                 mb.close()
                 t.join(2.0)
                 assert not t.is_alive() and time.monotonic() - t0 < 1.0
+                assert errors == []
                 assert mb.drain() == [] and mb.pop() is None and len(mb) == 0
             finally:
                 mb.close()
+
+
+def test_pull_mailbox_closed_under_a_reading_thread_never_raises_in_it() -> None:
+    """close() on one thread while another drains with samples in flight: the reader sees an
+    empty mailbox, never an exception (a try_recv racing the undeclare raised a borrow error
+    in ~1 of 230 such trials before both took the mailbox's lock)."""
+    keys = link.Keys(RUN)
+    errors: list[str] = []
+    with link.open_session(["tcp/127.0.0.1:0"], [], mode="router") as hub:
+        eps = link.bound_endpoints(hub)
+        with link.open_session([], eps, mode="client") as a, \
+                link.open_session([], eps, mode="client") as b, \
+                link.Publisher(a, keys.m2s_rx) as pub:
+            for _ in range(150):
+                mb = link.Mailbox(b, keys.m2s_rx, pull=True)
+                assert pub.wait_matching(5.0)
+                stop = threading.Event()
+
+                def reader(mb: link.Mailbox = mb, stop: threading.Event = stop) -> None:
+                    while not stop.is_set():
+                        try:
+                            mb.drain()
+                            len(mb)
+                        except Exception as e:  # noqa: BLE001 - what the test looks for
+                            errors.append(repr(e))
+                            return
+
+                t = threading.Thread(target=reader)
+                t.start()
+                for _ in range(20):
+                    pub.put(b"x")
+                mb.close()
+                stop.set()
+                t.join(5.0)
+                assert not t.is_alive()
+    assert errors == []

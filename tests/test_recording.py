@@ -425,3 +425,18 @@ def test_a_file_only_recording_coalesces_longer_than_a_live_one(tmp_path: Path, 
     assert _rows(_chunks(runs["file"])[counts]) == 8
     np.testing.assert_array_equal(read_recording(runs["file"]).sites["master"]["q"],
                                   read_recording(runs["short"]).sites["master"]["q"])
+
+
+def test_a_last_report_of_rejects_only_is_the_count_read_back(tmp_path: Path, plan: Plan) -> None:
+    """The counts are cumulative, one row per report, and the reader keeps the last tick's: a
+    report with rejects and no records (it has no sequence number of its own) still goes on a
+    later tick than the one before, so its rejects are in what is read back."""
+    d = "master_to_slave"
+    path = tmp_path / "rej.rrd"
+    with Recorder(save=path, run_id="rej", out=io.StringIO()) as rec:
+        rec.log_metadata(plan)
+        rec.log_net_records(d, _netrecs(0, 100))
+        rec.log_net_records(d, wire.NetRecords(
+            direction=d, seq=[], t_send_s=[], t_recv_s=[], delays_s=[], release_tick=None,
+            released_seq=[], lateness_s=[], rejected={"bad_token": 3}))
+    assert read_recording(path).net_counts[d]["rejected"] == 2 + 3

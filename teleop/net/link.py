@@ -432,13 +432,13 @@ class Mailbox:
         self.pull = pull
         handler: Any
         if pull:
-            if wakeup is not None or direct:
-                raise ValueError("Mailbox(pull=True) runs nothing on arrival: no wakeup, "
-                                 "no direct callback")
+            if wakeup is not None or direct or maxlen is None:
+                raise ValueError("Mailbox(pull=True) runs nothing on arrival (no wakeup, no "
+                                 "direct callback) and its channel is bounded (a maxlen)")
             # what was taken from the channel and not yet handed out (pop takes one at a
             # time); unbounded here: the channel's capacity bounds what comes in
             self._q: deque[bytes] = deque()
-            handler = zenoh.handlers.FifoChannel(100_000 if maxlen is None else maxlen)
+            handler = zenoh.handlers.FifoChannel(maxlen)
         else:
             self._q = deque(maxlen=maxlen)
             handler = zenoh.handlers.Callback(self._on_sample, indirect=False) if direct \
@@ -459,21 +459,24 @@ class Mailbox:
             self._wakeup.set()
 
     def _pull(self, limit: int = -1) -> None:
-        """Pull kind: move what the channel holds (at most `limit`; -1: all) into the queue."""
-        if self._closed:
-            return
-        q, recv = self._q, self._sub.try_recv
-        n = 0
-        try:
-            while n != limit:
-                sample = recv()
-                if sample is None:
-                    break
-                q.append(sample.payload.to_bytes())
-                n += 1
-        except zenoh.ZError:  # undeclared by close() on another thread: nothing more comes
-            pass
-        self.received += n
+        """Pull kind: move what the channel holds (at most `limit`; -1: all) into the queue.
+        Under `_cond`, which `close()` holds to undeclare: a `try_recv` racing an `undeclare`
+        raised a borrow error in the reader (~1 in 230 tries, an adversarial review)."""
+        with self._cond:
+            if self._closed:
+                return
+            q, recv = self._q, self._sub.try_recv
+            n = 0
+            try:
+                while n != limit:
+                    sample = recv()
+                    if sample is None:
+                        break
+                    q.append(sample.payload.to_bytes())
+                    n += 1
+            except zenoh.ZError:  # undeclared: nothing more comes
+                pass
+            self.received += n
 
     def __len__(self) -> int:
         if self.pull:
@@ -534,6 +537,15 @@ class Mailbox:
                 return
             self._closed = True
             self._cond.notify_all()
+            if self.pull:  # undeclared where no reader is in it (`_pull` holds the lock)
+                with contextlib.suppress(Exception):
+                    # a full channel blocks Zenoh's receive thread, and undeclare might wait
+                    # for it: emptied first (what is left after close is nobody's)
+                    while self._sub.try_recv() is not None:
+                        pass
+                    self._sub.undeclare()
+                return
+        # a callback kind outside the lock: undeclare waits for a callback that may want it
         with contextlib.suppress(Exception):
             self._sub.undeclare()
 

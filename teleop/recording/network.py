@@ -3,7 +3,6 @@ send tick, release lateness (wall mode), cumulative counts and the delay histogr
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -11,6 +10,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from teleop.net.counts import ReleaseCounts
 from teleop.recording import entities as ent
 from teleop.recording.columns import Columns
 
@@ -19,15 +19,15 @@ _COUNT_COLORS = [(31, 119, 180), (214, 39, 40), (255, 127, 14), (148, 103, 189),
 
 
 @dataclass
-class _Counts:
-    """One direction's counts over the records so far (NET_COUNT_FIELDS)."""
+class _Counts(ReleaseCounts):
+    """One direction's counts over the records so far (NET_COUNT_FIELDS): lost, duplicated and
+    reordered by the middleman's own rule (``ReleaseCounts.decided``)."""
 
     received: int = 0
-    lost: int = 0
-    duplicated: int = 0
-    reordered: int = 0
     rejected: int = 0
-    max_release: float = -math.inf  # a copy released before this one was reordered
+    # the tick of the last counts row: each row goes strictly later (the reader keeps one row
+    # per tick, and the last tick's is the run's cumulative counts), a batch of rejects only too
+    last_seq: int = -1
     hist: dict[int, int] = field(default_factory=dict)  # bin (NET_HIST_BIN_S) -> messages
 
 
@@ -60,8 +60,10 @@ class NetLog:
                 l_seq.append(np.asarray(records.released_seq, np.int64))
                 l_val.append(np.asarray(records.lateness_s, float))
             st.rejected += int(sum(records.rejected.values()))
-            c_seq.append(int(seq.max()) if len(seq) else (
-                int(max(records.released_seq)) if records.released_seq else 0))
+            at = int(seq.max()) if len(seq) else (
+                int(max(records.released_seq)) if records.released_seq else -1)
+            st.last_seq = max(st.last_seq + 1, at)
+            c_seq.append(st.last_seq)
             c_val.append([st.received, st.lost, st.duplicated, st.reordered, st.rejected])
         if d_seq and sum(len(x) for x in d_seq):
             cols.series(ent.net_added_delay(direction), cols.index(np.concatenate(d_seq), dt),
@@ -101,17 +103,9 @@ class NetLog:
         rts = records.release_tick
         for i, d in enumerate(delays):
             st.received += 1
-            if not d:
-                st.lost += 1
-                continue
-            if len(d) > 1:
-                st.duplicated += 1
             # a copy leaves at its release tick (lockstep) or at send time + delay (wall, as
             # the middleman schedules it): not at arrival + delay, since the middleman may take
             # a message up to a poll period after it arrived (netem.direction, pull path)
-            pts = [float(x) for x in rts[i]] if rts is not None and rts[i] else \
-                [records.t_send_s[i] + x for x in d]
-            if min(pts) < st.max_release:
-                st.reordered += 1
-            st.max_release = max(st.max_release, max(pts))
+            st.decided([] if not d else [float(x) for x in rts[i]] if rts is not None and rts[i]
+                       else [records.t_send_s[i] + x for x in d])
         return got, first

@@ -47,10 +47,10 @@ from teleop.recording.world import WORLD_RATE_HZ, World
 COALESCE_TICKS = 1000
 MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
 #: With only a file to write (no viewer to keep current), batches are held longer: the SDK keeps
-#: one footer manifest row per chunk in memory until the file is closed (~1.5 KB per chunk, ~60
-#: entities), so the chunk rate is the recording process's memory growth (bench/README "Soak"):
-#: ~165 chunks/s (0.25 MiB/s) at the live coalescing above, ~8 chunks/s at these. What a killed
-#: process loses of its file is at most this much more.
+#: one footer manifest row per chunk in memory until the file is closed (~3.4 KB per chunk, ~60
+#: entities), so the chunk rate drives most of the recording process's memory growth
+#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~9 chunks/s at these.
+#: What a killed process loses of its file is at most this much more.
 FILE_COALESCE_TICKS = 10_000
 FILE_MAX_LATENCY_S = 10.0
 

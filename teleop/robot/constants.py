@@ -28,8 +28,10 @@ from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_
 METHOD_VERSION = 2
 CACHE_ENV = "TELEOP_CACHE_DIR"
 #: how long a process waits for another one computing the same constants before it computes them
-#: itself (the iiwa takes ~10 s on one core of the 2-core VM; a run's processes plan at once)
-LOCK_WAIT_S = 120.0
+#: itself (the iiwa takes ~10 s on one core of the 2-core VM; a run's processes plan at once):
+#: well inside the launcher's 60 s for a child to be ready, so a stuck holder costs a waiter this
+#: much and not its run
+LOCK_WAIT_S = 30.0
 
 
 def cache_dir() -> pathlib.Path:
@@ -115,7 +117,8 @@ def computing(file: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[bool]
     lock of a process that dies."""
     try:
         file.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(file.with_suffix(".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+        # read-only is enough for flock (and opens another user's lock file in a shared cache)
+        fd = os.open(file.with_suffix(".lock"), os.O_RDONLY | os.O_CREAT, 0o644)
     except OSError:
         yield False
         return
