@@ -128,6 +128,28 @@ def reap(*procs: subprocess.Popen[bytes]) -> None:
 pytestmark = pytest.mark.slow
 
 
+
+def close_wakes_a_waiter(mb: link.Mailbox) -> None:
+    """close() from another thread ends a blocked get at once, twice is harmless, and the
+    waiter sees no exception."""
+    errors: list[BaseException] = []
+
+    def waiter() -> None:
+        try:
+            mb.get(10.0)
+        except BaseException as e:  # noqa: BLE001 - what the test looks for
+            errors.append(e)
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    time.sleep(0.05)
+    t0 = time.monotonic()
+    mb.close()
+    mb.close()
+    t.join(2.0)
+    assert not t.is_alive() and time.monotonic() - t0 < 1.0
+    assert errors == []
+
 def test_two_processes_all_samples_in_order(tmp_path: Path) -> None:
     n = 5000
     ready, result = tmp_path / "sub.ready", tmp_path / "result.json"
@@ -190,23 +212,7 @@ def test_helpers_in_one_process() -> None:
                 assert abs(off.offset_ns) < 5_000_000  # one host: one monotonic clock
                 assert sync.served >= 1
                 # close() is idempotent and wakes a blocked waiter
-                errors: list[BaseException] = []
-
-                def waiter() -> None:
-                    try:
-                        mb.get(10.0)
-                    except BaseException as e:  # noqa: BLE001 - what the test looks for
-                        errors.append(e)
-
-                t = threading.Thread(target=waiter)
-                t.start()
-                time.sleep(0.05)
-                t0 = time.monotonic()
-                mb.close()
-                mb.close()
-                t.join(2.0)
-                assert not t.is_alive() and time.monotonic() - t0 < 1.0
-                assert errors == []
+                close_wakes_a_waiter(mb)
                 tok.close()
                 assert watch.wait_gone(keys.alive("master"), 5.0)
                 assert keys.alive("master") in watch.lost
@@ -317,23 +323,7 @@ def test_pull_mailbox_takes_samples_from_zenohs_channel_on_the_readers_thread() 
                     assert mb.received == 305
                 # close() from another thread ends a wait at once and is idempotent; what
                 # comes after is nothing, never an exception
-                errors: list[BaseException] = []
-
-                def waiter() -> None:
-                    try:
-                        mb.get(10.0)
-                    except BaseException as e:  # noqa: BLE001 - what the test looks for
-                        errors.append(e)
-
-                t = threading.Thread(target=waiter)
-                t.start()
-                time.sleep(0.05)
-                t0 = time.monotonic()
-                mb.close()
-                mb.close()
-                t.join(2.0)
-                assert not t.is_alive() and time.monotonic() - t0 < 1.0
-                assert errors == []
+                close_wakes_a_waiter(mb)
                 assert mb.drain() == [] and mb.pop() is None and len(mb) == 0
             finally:
                 mb.close()
