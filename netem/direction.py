@@ -125,9 +125,13 @@ class DirectionLink:
     def poll(self) -> None:
         """Pull path: handle every sample waiting in the channel, in arrival order."""
         with self._lock:
-            if self._started and self.mailbox is not None:
-                for buf in self.mailbox.drain():
-                    self.receive(buf)
+            self._take_pulled()
+
+    def _take_pulled(self) -> None:
+        """`poll`'s work, the caller holding `_lock`: nothing before the start or once stopped."""
+        if self._started and self.mailbox is not None:
+            for buf in self.mailbox.drain():
+                self.receive(buf)
 
     def receive(self, buf: bytes) -> None:
         """The one receive path: decode, admit, decide and forward one `samples` message."""
@@ -160,13 +164,11 @@ class DirectionLink:
             self.listener.close()
         with self._lock:  # a sample being handled finishes first; later ones are dropped
             if self.mailbox is not None:
-                if self._started:  # what had arrived is counted, as on the callback path
-                    try:
-                        for buf in self.mailbox.drain():
-                            self.receive(buf)
-                    except Exception:  # the release thread's own failure, said already:
-                        log.exception("%s: the samples left at stop could not be handled",
-                                      self.direction)  # the final netstats still go out
+                try:  # what had arrived is counted, as on the callback path
+                    self._take_pulled()
+                except Exception:  # the release thread's own failure, said already:
+                    log.exception("%s: the samples left at stop could not be handled",
+                                  self.direction)  # the final netstats still go out
                 self.mailbox.close()
             self._started = False
 

@@ -484,19 +484,14 @@ class Mailbox:
         return len(self._q)
 
     def pop(self) -> bytes | None:
-        if self.pull:
-            if not self._q:
-                self._pull(1)
-            return self._q.popleft() if self._q else None
+        if self.pull and not self._q:
+            self._pull(1)
         with self._cond:
             return self._q.popleft() if self._q else None
 
     def drain(self) -> list[bytes]:
         if self.pull:
             self._pull()
-            out = list(self._q)
-            self._q.clear()
-            return out
         with self._cond:
             out = list(self._q)
             self._q.clear()

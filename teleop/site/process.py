@@ -138,9 +138,8 @@ def run_site(plan: Plan, opts: SiteOptions, make_agent: AgentFactory,
             # at once (this loop releases the GIL often: sys.setswitchinterval in site_main).
             # The clock is the scenario's, which the middleman's start repeats; a site whose
             # start says otherwise still runs right (a pull mailbox's wait polls).
-            rx = link.Mailbox(ses, keys.rx(direction_in(role)), pull=True) \
-                if sc.run.clock == "wall" else \
-                link.Mailbox(ses, keys.rx(direction_in(role)), direct=True)
+            pull = sc.run.clock == "wall"
+            rx = link.Mailbox(ses, keys.rx(direction_in(role)), pull=pull, direct=not pull)
             closers.append(rx)
             ctl = link.Mailbox(ses, keys.start)
             closers.append(ctl)
