@@ -96,6 +96,17 @@ def busy_processes(threshold_pct: float = 20.0) -> list[str]:
     return res
 
 
+def rss_kib(pid: int) -> int:
+    """Resident memory of process `pid` in KiB (VmRSS), 0 once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
 def q(xs: Iterable[float] | np.ndarray, p: float) -> float:
     a = np.asarray(list(xs) if not isinstance(xs, np.ndarray) else xs, dtype=float)
     return float(np.percentile(a, p)) if len(a) else math.nan

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import subprocess
 import sys
 import tempfile
@@ -31,18 +32,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._common import median, print_machine, table  # noqa: E402
+from bench._common import median, print_machine, rss_kib, table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = 50  # ticks per telemetry batch
 NET_BATCH = 83  # records per middleman report (~12 per second at 1 kHz)
-
-
-def rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
@@ -86,7 +80,7 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
                     release_tick=[[k + 30] for k in seq], released_seq=seq,
                     lateness_s=[1e-4] * len(seq), rejected={}), plan.dt_s)
         rec.rec.flush()
-        after.append(rss_mib())
+        after.append(rss_kib(os.getpid()) / 1024)
     rec.close()
     print(" ".join(f"{x:.2f}" for x in after))
 

@@ -28,20 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from teleop.procs import module_pid
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench._common import rss_kib  # noqa: E402
+from teleop.procs import module_pid  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ROLES = ("launcher", "netem", "master_site", "slave_site")
-
-
-def rss_kib(pid: int) -> int:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
 
 
 def open_fds(pid: int) -> int:
