@@ -12,7 +12,8 @@ messages, as the middleman reports them), the ticks shifted on each round. What 
   ``FILE_COALESCE_TICKS``, the middleman's records with them); ``live`` is what it does when a
   viewer is fed too (``COALESCE_TICKS``: 10x more chunks); ``nofooter`` is ``file`` with
   Rerun's ``FileSink(write_footer=False)`` (the SDK keeps the footer's manifest in memory until
-  the file is closed: what is left without it is not the footer's).
+  the file is closed: what is left without it is not the footer's). ``MODE@TICKS`` holds
+  batches for ``TICKS`` instead (``file@10000``: the hold before session 7).
 
 Growth is from the end of round 2 (after the first coalesced flushes) to the last round, per
 1000 ticks of telemetry (= per second of a 1 kHz run). The 10-minute wall soak
@@ -47,13 +48,15 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
     from teleop.plan import make_plan
     from teleop.scenario import parse_scenario
 
+    mode, _, hold = mode.partition("@")
     demo = ROOT / "scenarios" / "demo.toml"
     plan = make_plan(parse_scenario(demo.read_text(), overrides={"run.duration_s": seconds},
                                     path=demo))
     view = run_single(plan).view  # no thread has started yet: the engine is this thread
     ms, ss, n = view.master, view.slave, len(view.t)
     rec = writer.Recorder(save=out, run_id="mem", out=io.StringIO(), coalesce_ticks=(
-        writer.COALESCE_TICKS if mode == "live" else None), write_footer=mode != "nofooter")
+        int(hold) if hold else writer.COALESCE_TICKS if mode == "live" else None),
+        write_footer=mode != "nofooter")
     rec.log_metadata(plan)
     rec.log_world(plan)
 
@@ -90,8 +93,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=24)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--modes", default="file,live,nofooter")
-    ap.add_argument("--child", choices=("file", "live", "nofooter"), help=argparse.SUPPRESS)
+    ap.add_argument("--modes", default="file,live,nofooter",
+                    help="comma-separated: file, live, nofooter, each optionally @TICKS")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:

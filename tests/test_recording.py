@@ -427,6 +427,101 @@ def test_a_file_only_recording_coalesces_longer_than_a_live_one(tmp_path: Path, 
                                   read_recording(runs["short"]).sites["master"]["q"])
 
 
+def _series(path: Path, entity: str) -> np.ndarray:
+    """An entity's Scalars on the timeline, in tick order, as written."""
+    from teleop.recording.rrd import rows_of
+
+    parts = [(rb.column(ent.SIM_TIME).to_numpy(), rows_of(rb.column("Scalars:scalars")))
+             for rb in (c.to_record_batch() for c in _chunks(path)[entity] if not c.is_static)]
+    t = np.concatenate([p[0] for p in parts])
+    return np.concatenate([p[1] for p in parts])[np.argsort(t, kind="stable")]
+
+
+def test_a_held_joined_view_logs_what_the_whole_view_gives(tmp_path: Path, plan: Plan,
+                                                          view: JointView) -> None:
+    """A file-only recorder holds the joined view trimmed to the columns ``log_joint`` reads
+    (the view as joined copies every column of both sites): the error norms and V written from
+    the held pieces are those of the whole view, bit for bit."""
+    from teleop.observe.summary import lyapunov_series
+
+    path = tmp_path / "j.rrd"
+    with Recorder(save=path, run_id="j", out=io.StringIO()) as rec:
+        log_run(rec, plan, view)
+    assert _timeline_chunks(path, ent.STABILITY_V) == 1  # held whole, then written once
+    V = lyapunov_series(view, plan)
+    assert V is not None
+    np.testing.assert_array_equal(_series(path, ent.STABILITY_V)[:, 0], V)
+    np.testing.assert_array_equal(_series(path, ent.ERROR_NORM)[:, 0], view.error_norm())
+    np.testing.assert_array_equal(
+        _series(path, ent.ERROR_PROXY_PROXY)[:, 0],
+        np.linalg.norm(view.master["qh"] - view.slave["qh"], axis=1))
+
+
+def test_a_file_only_hold_is_bounded_in_bytes(tmp_path: Path, plan: Plan,
+                                              view: JointView) -> None:
+    """Whatever the robot's row size, a key's held telemetry is flushed once it reaches
+    ``hold_bytes``: more chunks, the same rows."""
+    from teleop.recording.writer import FILE_HOLD_BYTES
+
+    one = sum(v[:BATCH].nbytes for v in view.master.cols.values()) + 8 * BATCH
+    assert FILE_HOLD_BYTES > 100 * one  # the default does not cut the planar arm's 30 s
+    path = tmp_path / "b.rrd"
+    with Recorder(save=path, run_id="b", out=io.StringIO(), hold_bytes=3 * one) as rec:
+        log_run(rec, plan, view)
+    q = ent.site_vector("master", "q")
+    n = len(view.t)
+    assert _timeline_chunks(path, q) == math.ceil(n / (3 * BATCH))
+    assert _rows(_chunks(path)[q]) == n
+    np.testing.assert_array_equal(read_recording(path).sites["master"]["q"],
+                                  view.master["q"])
+
+
+_HEAP_PROBE = """
+import ctypes, sys
+import numpy as np
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                                                "usmblks", "fsmblks", "uordblks", "fordblks",
+                                                "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+
+def mmapped(nbytes):
+    m0 = libc.mallinfo2().hblkhd
+    a = np.ones(nbytes // 8)
+    got = libc.mallinfo2().hblkhd - m0 >= nbytes
+    del a
+    return got
+
+del_big = np.ones(3 << 20); del del_big  # a 24 MB block freed: glibc's threshold rises to it
+before = mmapped(12 << 20)
+if sys.argv[1] == "fix":
+    from teleop.recording.writer import steady_heap
+    assert steady_heap()
+print(before, mmapped(20 << 20))
+"""
+
+
+def test_a_recording_process_keeps_flush_sized_arrays_off_its_heap(tmp_path: Path) -> None:
+    """``steady_heap`` (every enabled Recorder): after glibc has raised its mmap threshold (a
+    large block freed), an array of a flush's size still gets its own mapping, returned at its
+    free, instead of a piece of a heap that fragments (the launcher's growth, bench/README
+    "Soak"). Checked in fresh processes: without the fix the same array comes from the heap."""
+    import subprocess
+    import sys
+
+    got = {}
+    for mode in ("fix", "nofix"):
+        p = subprocess.run([sys.executable, "-c", _HEAP_PROBE, mode], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, p.stderr[-2000:]
+        got[mode] = p.stdout.split()
+    assert got["nofix"] == ["False", "False"]  # the premise: glibc's dynamic threshold
+    assert got["fix"] == ["False", "True"]
+
+
 def test_a_last_report_of_rejects_only_is_the_count_read_back(tmp_path: Path, plan: Plan) -> None:
     """The counts are cumulative, one row per report, and the reader keeps the last tick's: a
     report with rejects and no records (it has no sequence number of its own) still goes on a

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import rerun as rr
@@ -31,6 +31,21 @@ class _Counts(ReleaseCounts):
     hist: dict[int, int] = field(default_factory=dict)  # bin (NET_HIST_BIN_S) -> messages
 
 
+class NetPiece(NamedTuple):
+    """One ``wire.NetRecords`` batch as a recorder holds it until the flush: numpy columns,
+    its counts already taken. The batch itself is Python lists, ~10 objects per message: held,
+    they were ~11 000 objects a second at 1 kHz, freed at each flush, and the recording
+    process's heap fragmented around them (bench/README "Soak")."""
+
+    records: int  # messages in the batch (what the hold counts)
+    d_seq: Any  # sequence numbers of the messages that got through
+    d_val: Any  # their first copy's added delay
+    l_seq: Any  # released sequence numbers with a lateness (wall), or None
+    l_val: Any
+    c_seq: int  # the tick of this batch's cumulative counts row
+    c_val: list[int]
+
+
 class NetLog:
     """What the recorder keeps of the middleman's records between batches."""
 
@@ -38,46 +53,48 @@ class NetLog:
         self.cols = cols
         self._counts: dict[str, _Counts] = {}
 
-    def log(self, direction: str, batches: Sequence[Any], dt: float) -> None:
-        """Consecutive ``wire.NetRecords`` batches of one direction, one chunk per entity: the
-        added delays and release lateness of every record, the cumulative counts after each
-        batch (one row per batch, at its last sequence number), the histogram after the last."""
-        cols = self.cols
+    def take(self, direction: str, records: Any) -> NetPiece:
+        """One ``wire.NetRecords`` batch counted (in arrival order) and made columns."""
         st = self._counts.setdefault(direction, _Counts())
-        d_seq: list[Any] = []
-        d_val: list[Any] = []
-        l_seq: list[Any] = []
-        l_val: list[Any] = []
-        c_seq: list[int] = []
-        c_val: list[list[int]] = []
-        for records in batches:
-            seq = np.asarray(records.seq, np.int64)
-            if len(seq):
-                got, first = self._delays(records, seq, st)
-                d_seq.append(seq[got])
-                d_val.append(first)
-            if records.released_seq and records.lateness_s:
-                l_seq.append(np.asarray(records.released_seq, np.int64))
-                l_val.append(np.asarray(records.lateness_s, float))
-            st.rejected += int(sum(records.rejected.values()))
-            at = int(seq.max()) if len(seq) else (
-                int(max(records.released_seq)) if records.released_seq else -1)
-            st.last_seq = max(st.last_seq + 1, at)
-            c_seq.append(st.last_seq)
-            c_val.append([st.received, st.lost, st.duplicated, st.reordered, st.rejected])
+        seq = np.asarray(records.seq, np.int64)
+        d_seq = d_val = l_seq = l_val = None
+        if len(seq):
+            got, d_val = self._delays(records, seq, st)
+            d_seq = seq[got]
+        if records.released_seq and records.lateness_s:
+            l_seq = np.asarray(records.released_seq, np.int64)
+            l_val = np.asarray(records.lateness_s, float)
+        st.rejected += int(sum(records.rejected.values()))
+        at = int(seq.max()) if len(seq) else (
+            int(max(records.released_seq)) if records.released_seq else -1)
+        st.last_seq = max(st.last_seq + 1, at)
+        return NetPiece(len(seq), d_seq, d_val, l_seq, l_val, st.last_seq,
+                      [st.received, st.lost, st.duplicated, st.reordered, st.rejected])
+
+    def log(self, direction: str, pieces: Sequence[NetPiece], dt: float) -> None:
+        """Consecutive batches of one direction (``take``), one chunk per entity: the added
+        delays and release lateness of every record, the cumulative counts after each batch
+        (one row per batch, at its last sequence number), the histogram after the last."""
+        if not pieces:
+            return
+        cols = self.cols
+        st = self._counts[direction]
+        d_seq = [p.d_seq for p in pieces if p.d_seq is not None]
         if d_seq and sum(len(x) for x in d_seq):
             cols.series(ent.net_added_delay(direction), cols.index(np.concatenate(d_seq), dt),
-                        np.concatenate(d_val), [f"added delay {direction}"], [(31, 119, 180)])
+                        np.concatenate([p.d_val for p in pieces if p.d_seq is not None]),
+                        [f"added delay {direction}"], [(31, 119, 180)])
+        l_seq = [p.l_seq for p in pieces if p.l_seq is not None]
         if l_seq:
             rs = np.concatenate(l_seq)
             order = np.argsort(rs, kind="stable")
             cols.series(ent.net_lateness(direction), cols.index(rs[order], dt),
-                        np.concatenate(l_val)[order],
+                        np.concatenate([p.l_val for p in pieces if p.l_seq is not None])[order],
                         [f"release lateness {direction}"], [(127, 127, 127)])
-        if not c_seq:
-            return
+        c_seq = [p.c_seq for p in pieces]
         cols.series(ent.net_counts(direction), cols.index(np.array(c_seq, np.int64), dt),
-                    np.array(c_val, float), list(ent.NET_COUNT_FIELDS), _COUNT_COLORS)
+                    np.array([p.c_val for p in pieces], float), list(ent.NET_COUNT_FIELDS),
+                    _COUNT_COLORS)
         if st.hist:
             hi = max(st.hist)
             counts = np.zeros(hi + 1)

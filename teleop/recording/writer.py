@@ -37,7 +37,7 @@ from teleop.lifecycle import need_teardown
 from teleop.observe.telemetry import Arr, JointView, SiteTrace
 from teleop.recording import entities as ent
 from teleop.recording.columns import Columns, concat, json_default, ns
-from teleop.recording.network import NetLog
+from teleop.recording.network import NetLog, NetPiece
 from teleop.recording.series import log_joint, log_site
 from teleop.recording.viewer import SPAWN_PORT, ViewerServer, has_display, reachable
 from teleop.recording.world import WORLD_RATE_HZ, World
@@ -47,17 +47,65 @@ from teleop.recording.world import WORLD_RATE_HZ, World
 COALESCE_TICKS = 1000
 MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
 #: With only a file to write (no viewer to keep current), batches are held longer: the SDK keeps
-#: one footer manifest row per chunk in memory until the file is closed (~3.4 KB per chunk, ~60
-#: entities), so the chunk rate drives most of the recording process's memory growth
-#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~9 chunks/s at these.
-#: What a killed process loses of its file is at most this much more.
+#: one footer manifest row per chunk in memory until the file is closed (~3.4-5 KB per chunk,
+#: ~60 entities), so the chunk rate drives most of the recording process's memory growth
+#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~6 chunks/s at these.
+#: What a killed (SIGKILL) process loses of its file is at most this much more.
 FILE_COALESCE_TICKS = 10_000
 FILE_MAX_LATENCY_S = 10.0
+#: ... or once this much telemetry is held for one key (a site, the joined view): what the hold
+#: costs in memory stays bounded whatever the robot (the iiwa's 1.8 KB per tick and site would
+#: be 18 MB per site in 10 s; the planar arm's 464 B, 4.6 MB)
+FILE_HOLD_BYTES = 16 << 20
+#: the columns of a held joined view: what ``series.log_joint`` reads (the error norms, V); the
+#: view as joined is a copy of every column of both sites
+JOINT_COLUMNS = ("q", "qd", "qh", "qhd", "M", "V2")
 
 
 def _text(obj: Any) -> rr.TextDocument:
     return rr.TextDocument(obj if isinstance(obj, str) else json.dumps(
         obj, indent=1, default=json_default), media_type="text/plain")
+
+
+#: glibc's mallopt parameters M_TRIM_THRESHOLD and M_MMAP_THRESHOLD, fixed at their defaults
+#: (see ``steady_heap``)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 128 << 10
+_heap_fixed = False
+
+
+def steady_heap() -> bool:
+    """Keep a recording process's heap from growing with the run (issue 14, bench/README
+    "Soak"): every flush concatenates held batches into arrays of 100 KB-10 MB that live for a
+    moment. glibc raises its mmap threshold to the size of the largest mmapped block freed so
+    far, so after the first flush all of these come from the heap, which fragments and grows
+    a few MiB per minute without ever being returned. Fixing the threshold at its default
+    keeps them mmapped, each returned at its free (a 150 s wall run, launcher RSS from t = 60 s:
+    +9.8 -> +4.7 MiB, flat from 80 s); the trim threshold, which glibc raises with it, goes
+    back to its default too. Once per process; False where the C library is not glibc
+    (nothing done)."""
+    global _heap_fixed
+    if _heap_fixed:
+        return True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        _heap_fixed = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and \
+            bool(libc.mallopt(_M_TRIM_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
+    return _heap_fixed
+
+
+def _nbytes(trace: SiteTrace) -> int:
+    return int(trace.tick.nbytes + sum(v.nbytes for v in trace.cols.values()))
+
+
+def _only(trace: SiteTrace, keys: Iterable[str]) -> SiteTrace:
+    """The trace with only the columns ``keys`` it has (the arrays shared, not copied)."""
+    return SiteTrace(trace.site, trace.n, trace.tick,
+                     {k: trace.cols[k] for k in keys if k in trace.cols})
 
 
 class Recorder:
@@ -76,15 +124,16 @@ class Recorder:
                  spawn: bool = False, serve: bool | str = False, blueprint: Any = None,
                  world_rate_hz: float = WORLD_RATE_HZ, write_footer: bool = True,
                  coalesce_ticks: int | None = None, max_latency_s: float | None = None,
-                 out: Any = None) -> None:
+                 hold_bytes: int | None = None, out: Any = None) -> None:
         self.run_id = run_id or f"r{int(time.time())}-{uuid.uuid4().hex[:6]}"
         self.recording_id = recording_id or self.run_id
         self.role = role
         self.world_rate_hz = world_rate_hz
         self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
         self._pending_joint: list[tuple[JointView, Any]] = []
-        self._pending_net: dict[str, list[tuple[Any, float]]] = {}
+        self._pending_net: dict[str, list[tuple[NetPiece, float]]] = {}
         self._since: dict[str, float] = {}
+        self._held_bytes: dict[str, int] = {}
         self._out = out if out is not None else sys.stderr
         self.server: ViewerServer | None = None
         self.spawned = False
@@ -103,6 +152,7 @@ class Recorder:
             COALESCE_TICKS if self.live else FILE_COALESCE_TICKS)))
         self.max_latency_s = float(max_latency_s if max_latency_s is not None else (
             MAX_LATENCY_S if self.live else FILE_MAX_LATENCY_S))
+        self.hold_bytes = int(hold_bytes if hold_bytes is not None else FILE_HOLD_BYTES)
         # only when enabled (a disabled stream warns on every call)
         self.rec: rr.RecordingStream
         self._cols: Columns
@@ -110,6 +160,7 @@ class Recorder:
         self._net: NetLog
         if not self.enabled:
             return
+        steady_heap()
         self.rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
         self._cols = Columns(self.rec)
         self._world = World(self._cols, world_rate_hz, self._say)
@@ -292,6 +343,7 @@ class Recorder:
             if not held:
                 self._since[site] = time.monotonic()
             held.append((trace, None if wall_time_s is None else np.asarray(wall_time_s), dt))
+            self._held_bytes[site] = self._held_bytes.get(site, 0) + _nbytes(trace)
             if self._due(site, sum(len(t) for t, _, _ in held)):
                 self._flush_site(site)
 
@@ -301,10 +353,14 @@ class Recorder:
         plan = plan or self.plan
         if not self.enabled or plan is None or len(view.t) == 0:
             return
+        view = JointView(_only(view.master, JOINT_COLUMNS), _only(view.slave, JOINT_COLUMNS),
+                         view.dt_s, view.missing_ticks)
         with self._lock:
             if not self._pending_joint:
                 self._since["joint"] = time.monotonic()
             self._pending_joint.append((view, plan))
+            self._held_bytes["joint"] = self._held_bytes.get("joint", 0) + _nbytes(
+                view.master) + _nbytes(view.slave)
             if self._due("joint", sum(len(v.t) for v, _ in self._pending_joint)):
                 self._flush_joint()
 
@@ -319,15 +375,17 @@ class Recorder:
             held = self._pending_net.setdefault(direction, [])
             if not held:
                 self._since[key] = time.monotonic()
-            held.append((records, dt))
-            if self._due(key, sum(len(r.seq) for r, _ in held)):
+            held.append((self._net.take(direction, records), dt))
+            if self._due(key, sum(p.records for p, _ in held)):
                 self._flush_net(direction)
 
     def _due(self, key: str, ticks: int) -> bool:
         return ticks >= self.coalesce_ticks or \
+            self._held_bytes.get(key, 0) >= self.hold_bytes or \
             time.monotonic() - self._since[key] >= self.max_latency_s
 
     def _flush_site(self, site: str) -> None:
+        self._held_bytes.pop(site, None)
         held = self._pending_site.pop(site, [])
         if not held:
             return
@@ -342,6 +400,7 @@ class Recorder:
             self._net.log(direction, [r for r, _ in held], held[0][1])
 
     def _flush_joint(self) -> None:
+        self._held_bytes.pop("joint", None)
         held, self._pending_joint = self._pending_joint, []
         if not held:
             return
