@@ -49,13 +49,14 @@ MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a
 #: With only a file to write (no viewer to keep current), batches are held longer: the SDK keeps
 #: one footer manifest row per chunk in memory until the file is closed (~3.4-5 KB per chunk,
 #: ~60 entities), so the chunk rate drives most of the recording process's memory growth
-#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~6 chunks/s at these.
+#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~2 chunks/s at these
+#: (a 1 kHz wall run, launcher RSS from t = 60 s: +0.040 MiB/s at 10 s, +0.025 at 30 s).
 #: What a killed (SIGKILL) process loses of its file is at most this much more.
-FILE_COALESCE_TICKS = 10_000
-FILE_MAX_LATENCY_S = 10.0
+FILE_COALESCE_TICKS = 30_000
+FILE_MAX_LATENCY_S = 30.0
 #: ... or once this much telemetry is held for one key (a site, the joined view): what the hold
-#: costs in memory stays bounded whatever the robot (the iiwa's 1.8 KB per tick and site would
-#: be 18 MB per site in 10 s; the planar arm's 464 B, 4.6 MB)
+#: costs in memory stays bounded whatever the robot (the planar arm's 464 B per tick and site
+#: are 14 MB in 30 s; the iiwa's 1.8 KB would be 54 MB, and is cut at ~9 s)
 FILE_HOLD_BYTES = 16 << 20
 #: the columns of a held joined view: what ``series.log_joint`` reads (the error norms, V); the
 #: view as joined is a copy of every column of both sites
