@@ -9,7 +9,8 @@ Every delay is in `[0, spec.cap_s]`.
 Determinism: the same spec, seed and sequence of `decide` calls give the same decisions. Delay,
 i.i.d. loss, burst loss and duplication each draw from their own stream (spawned from one
 `SeedSequence(seed)`), one draw each per message whatever the outcome, so for example raising
-`loss` changes which messages are lost but not the delays of the others.
+`loss` changes which messages are lost but not the delays of the others (a probability of 0
+draws nothing: such a draw could never come out below it, and its stream serves nothing else).
 
 Order of decisions per message: draw the delay, then loss (i.i.d. or Gilbert-Elliott; a lost
 message has no copies), then duplication of a surviving message, then FIFO.
@@ -97,6 +98,10 @@ class Channel:
         self._trace_d: np.ndarray | None = None
         self._walk_x = 0.0
         self._iid = spec.model in ("uniform", "normal", "pareto")
+        # a draw compared with a probability of 0 is never below it (random() is in [0, 1)),
+        # and its stream serves nothing else: such draws are skipped, the decisions the same
+        self._draw_loss = spec.loss > 0.0
+        self._draw_dup = spec.duplicate > 0.0
         self._sampler = self._make_sampler()
         self.min_delay_s = min(max(self._min_delay(), 0.0), self._cap)
 
@@ -170,7 +175,7 @@ class Channel:
 
     def _lost(self) -> bool:
         spec = self.spec
-        lost = bool(self._rng_loss.random() < spec.loss)
+        lost = self._draw_loss and bool(self._rng_loss.random() < spec.loss)
         burst = spec.burst
         if burst is not None:
             u_loss, u_step = self._rng_burst.random(2)
@@ -192,7 +197,7 @@ class Channel:
         else:
             d1 = self._sampler(self._rng_delay)
         lost = self._lost()
-        dup = bool(self._rng_dup.random() < spec.duplicate)
+        dup = self._draw_dup and bool(self._rng_dup.random() < spec.duplicate)
         if lost:
             return []
         copies = [d1]

@@ -142,8 +142,10 @@ class Running:
     append = add
 
     def extend(self, xs: Iterable[float]) -> None:
-        for x in xs:
-            self.add(x)
+        # the same as `add` of each (a merge is exact whatever the blocks: ExactSum, counts)
+        self._pending.extend(map(float, xs))
+        if len(self._pending) >= self._PENDING:
+            self._merge()
 
     def _merge(self) -> None:
         if self._pending:
