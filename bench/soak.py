@@ -11,7 +11,9 @@ first sample after the warm-up (`--warmup`, 60 s of wall time) to the last, and 
 completeness of the run's summary (ticks joined against the ticks run, rows lost). Wall runs also
 read the recording back for the deadline misses per minute (`--save` is implied for them; a
 lockstep hour is not recorded unless asked: ~45 MB per minute of disk).
-Goal: RSS growth under 5 % after warm-up per process, no fd growth, 0 telemetry rows lost.
+Goal: RSS growth under 5 % after warm-up per process, no fd growth, 0 telemetry rows lost. The
+slope over the second half of the run is printed too: a process whose memory is bounded is flat
+there, whatever steps it took to reach its working size.
 """
 
 from __future__ import annotations
@@ -63,6 +65,16 @@ def growth(samples: list[tuple[float, dict[str, tuple[int, int]]]], warmup_s: fl
         (r0, f0), (r1, f1) = first[k], last[k]
         g = (r1 - r0) / r0 if r0 else float("nan")
         print(f"  {k:12s} {r0 / 1024:8.1f} {r1 / 1024:8.1f} {g:+8.2%} {f0:4d} {f1:4d}")
+    # what a warm-up cannot hide: the trend of the second half (a bounded process is flat there,
+    # whatever steps it took to reach its working size, e.g. the recording's 30 s hold)
+    half = [(t, s) for t, s in samples if t >= (t0 + t1) / 2 and len(s) == len(ROLES)]
+    if len(half) >= 3:
+        ts = np.array([t for t, _ in half])
+        print(f"\nslope of the second half (t = {ts[0]:.0f} to {ts[-1]:.0f} s, least squares):")
+        for k in ROLES:
+            rss = np.array([s[k][0] / 1024 for _, s in half])
+            slope = float(np.polyfit(ts, rss, 1)[0]) * 60  # MiB per minute
+            print(f"  {k:12s} {slope:+7.3f} MiB/min ({slope * 10 / rss[0]:+.2%} per 10 min)")
 
 
 def main() -> int:
