@@ -84,6 +84,19 @@ def _rows(chunks: list[Any]) -> int:
     return sum(c.num_rows for c in chunks if not c.is_static)
 
 
+def test_the_recording_passes_rerun_s_own_verify(rrd: Path) -> None:
+    """`rerun rrd verify` (the SDK's command line, installed with rerun-sdk) finds nothing wrong
+    with a run's recording: its footer, its chunks, every component against its archetype."""
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("rerun")
+    p = subprocess.run([str(exe), "rrd", "verify", str(rrd)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, (p.stdout + p.stderr)[-2000:]
+    assert "verified without error" in p.stdout + p.stderr
+
+
 def test_streams_exist_with_lengths(rrd: Path, view: JointView) -> None:
     recs = RrdReader(rrd).recordings()
     assert [(r.application_id, r.recording_id) for r in recs] == [("teleop", "test-run")]
@@ -395,8 +408,8 @@ def _timeline_chunks(path: Path, entity: str) -> int:
 
 def test_a_file_only_recording_coalesces_longer_than_a_live_one(tmp_path: Path, plan: Plan,
                                                                  view: JointView) -> None:
-    """The SDK keeps a footer row per chunk in memory until close, so a file-only recorder holds
-    batches for FILE_COALESCE_TICKS (the chunk rate is its memory growth, bench/README "Soak");
+    """The SDK's memory grows with the chunks sent, so a file-only recorder holds batches for
+    FILE_COALESCE_TICKS (the chunk rate is its memory growth, bench/README "Soak");
     the middleman's records are held the same way, one chunk per entity for many batches."""
     from teleop.recording.writer import COALESCE_TICKS, FILE_COALESCE_TICKS
 

@@ -46,12 +46,12 @@ from teleop.recording.world import WORLD_RATE_HZ, World
 #: carries its schema (~1.5 KB), so 100-tick batches would cost ~10x more per tick
 COALESCE_TICKS = 1000
 MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
-#: With only a file to write (no viewer to keep current), batches are held longer: the SDK keeps
-#: one footer manifest row per chunk in memory until the file is closed (~3.4-5 KB per chunk,
-#: ~60 entities), so the chunk rate drives most of the recording process's memory growth
-#: (bench/README "Soak"): ~165 chunks/s at the live coalescing above, ~2 chunks/s at these
-#: (a 1 kHz wall run, launcher RSS from t = 60 s: +0.040 MiB/s at 10 s, +0.025 at 30 s).
-#: What a killed (SIGKILL) process loses of its file is at most this much more.
+#: With only a file to write (no viewer to keep current), batches are held longer: the Rerun
+#: SDK's own allocator grows with the number of chunks sent (not only its footer's index: a
+#: footerless file grows as much), so the chunk rate drives the recording process's memory
+#: growth (bench/README "Soak"): ~165 chunks/s at the live coalescing above (~60 entities),
+#: ~2 chunks/s at these (a 1 kHz wall run, launcher RSS from t = 60 s: +0.040 MiB/s at 10 s,
+#: +0.025 at 30 s). What a killed (SIGKILL) process loses of its file is at most this much more.
 FILE_COALESCE_TICKS = 30_000
 FILE_MAX_LATENCY_S = 30.0
 #: ... or once this much telemetry is held for one key (a site, the joined view): what the hold
