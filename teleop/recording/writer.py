@@ -133,8 +133,8 @@ class Recorder:
         self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
         self._pending_joint: list[tuple[JointView, Any]] = []
         self._pending_net: dict[str, list[tuple[NetPiece, float]]] = {}
-        self._since: dict[str, float] = {}
-        self._held_bytes: dict[str, int] = {}
+        #: per held key (a site, "joint", "net/<direction>"): [since (monotonic s), ticks, bytes]
+        self._held: dict[str, list[float]] = {}
         self._out = out if out is not None else sys.stderr
         self.server: ViewerServer | None = None
         self.spawned = False
@@ -334,18 +334,16 @@ class Recorder:
         """One flushed telemetry batch of one site: every column, once, on sim_time/tick
         (wall_time where given: epoch seconds per tick). With a plan (``log_metadata``), also
         the bounds at the batch edges and violation events. Batches are held until
-        ``coalesce_ticks`` ticks or ``max_latency_s`` have gathered (``flush`` sends them)."""
+        ``coalesce_ticks`` ticks, ``hold_bytes`` or ``max_latency_s`` have gathered (``flush``
+        sends them)."""
         if not self.enabled or len(trace) == 0:
             return
         dt = self._dt(dt_s, "log_site_batch")
         with self._lock:
             site = trace.site
-            held = self._pending_site.setdefault(site, [])
-            if not held:
-                self._since[site] = time.monotonic()
-            held.append((trace, None if wall_time_s is None else np.asarray(wall_time_s), dt))
-            self._held_bytes[site] = self._held_bytes.get(site, 0) + _nbytes(trace)
-            if self._due(site, sum(len(t) for t, _, _ in held)):
+            self._pending_site.setdefault(site, []).append(
+                (trace, None if wall_time_s is None else np.asarray(wall_time_s), dt))
+            if self._hold(site, len(trace), _nbytes(trace)):
                 self._flush_site(site)
 
     def log_joint(self, view: JointView, plan: Any = None) -> None:
@@ -357,12 +355,8 @@ class Recorder:
         view = JointView(_only(view.master, JOINT_COLUMNS), _only(view.slave, JOINT_COLUMNS),
                          view.dt_s, view.missing_ticks)
         with self._lock:
-            if not self._pending_joint:
-                self._since["joint"] = time.monotonic()
             self._pending_joint.append((view, plan))
-            self._held_bytes["joint"] = self._held_bytes.get("joint", 0) + _nbytes(
-                view.master) + _nbytes(view.slave)
-            if self._due("joint", sum(len(v.t) for v, _ in self._pending_joint)):
+            if self._hold("joint", len(view.t), _nbytes(view.master) + _nbytes(view.slave)):
                 self._flush_joint()
 
     def log_net_records(self, direction: str, records: Any, dt_s: float | None = None) -> None:
@@ -372,21 +366,23 @@ class Recorder:
             return
         dt = self._dt(dt_s, "log_net_records")
         with self._lock:
-            key = f"net/{direction}"
-            held = self._pending_net.setdefault(direction, [])
-            if not held:
-                self._since[key] = time.monotonic()
-            held.append((self._net.take(direction, records), dt))
-            if self._due(key, sum(p.records for p, _ in held)):
+            piece = self._net.take(direction, records)
+            self._pending_net.setdefault(direction, []).append((piece, dt))
+            if self._hold(f"net/{direction}", piece.records):
                 self._flush_net(direction)
 
-    def _due(self, key: str, ticks: int) -> bool:
-        return ticks >= self.coalesce_ticks or \
-            self._held_bytes.get(key, 0) >= self.hold_bytes or \
-            time.monotonic() - self._since[key] >= self.max_latency_s
+    def _hold(self, key: str, ticks: int, nbytes: int = 0) -> bool:
+        """One more batch held for ``key``: whether its hold is due (``coalesce_ticks`` ticks,
+        ``hold_bytes`` or ``max_latency_s`` since its first batch). The flush drops the tally."""
+        now = time.monotonic()
+        h = self._held.setdefault(key, [now, 0, 0])
+        h[1] += ticks
+        h[2] += nbytes
+        return h[1] >= self.coalesce_ticks or h[2] >= self.hold_bytes or \
+            now - h[0] >= self.max_latency_s
 
     def _flush_site(self, site: str) -> None:
-        self._held_bytes.pop(site, None)
+        self._held.pop(site, None)
         held = self._pending_site.pop(site, [])
         if not held:
             return
@@ -396,12 +392,13 @@ class Recorder:
         self._world.log_poses(trace, dt, wall)
 
     def _flush_net(self, direction: str) -> None:
+        self._held.pop(f"net/{direction}", None)
         held = self._pending_net.pop(direction, [])
         if held:
             self._net.log(direction, [r for r, _ in held], held[0][1])
 
     def _flush_joint(self) -> None:
-        self._held_bytes.pop("joint", None)
+        self._held.pop("joint", None)
         held, self._pending_joint = self._pending_joint, []
         if not held:
             return
