@@ -28,7 +28,7 @@ from typing import Any
 from teleop.control import proxy
 from teleop.net.roles import SITES
 from teleop.robot.constants import cache_dir as constants_dir
-from teleop.robot.constants import store_json
+from teleop.robot.constants import compute_once, store_json
 from teleop.theory.certificate import Certificate
 from teleop.theory.gains import Gains
 
@@ -112,15 +112,27 @@ def prime_zoh(gains: Gains, dt_s: float) -> int:
         key = proxy.zoh_key(**inputs)
         if key in proxy.known_rows:
             continue
-        f = _zoh_file(key)
-        rows = _load_zoh(f, key)
-        if rows is not None:
-            proxy.known_rows[key] = rows
-            hits += 1
-            continue
+        hits += _zoh_cached(key, inputs)
+    return hits
+
+
+def _zoh_cached(key: proxy.ZohKey, inputs: dict[str, Any]) -> bool:
+    """One proxy's rows into ``proxy.known_rows``: read from the cache (True), or computed
+    and stored (``compute_once``: the processes of a run that miss at once take turns)."""
+    f = _zoh_file(key)
+    hit = True
+
+    def compute() -> list[proxy.ZohRow]:
+        nonlocal hit
+        hit = False
         rows = proxy.zoh_rows(**inputs)  # the miss: scipy.linalg.expm, bit for bit as ever
         store_json(f, {"key": list(key), "rows": [list(r) for r in rows]})
-    return hits
+        return rows
+
+    rows = compute_once(f, lambda: _load_zoh(f, key), compute)
+    if hit:
+        proxy.known_rows[key] = rows
+    return hit
 
 
 def _load_zoh(f: pathlib.Path, key: proxy.ZohKey) -> list[proxy.ZohRow] | None:

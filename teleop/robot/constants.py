@@ -16,7 +16,8 @@ import os
 import pathlib
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 import numpy as np
 
@@ -32,6 +33,8 @@ CACHE_ENV = "TELEOP_CACHE_DIR"
 #: well inside the launcher's 60 s for a child to be ready, so a stuck holder costs a waiter this
 #: much and not its run
 LOCK_WAIT_S = 30.0
+
+T = TypeVar("T")
 
 
 def cache_dir() -> pathlib.Path:
@@ -79,17 +82,25 @@ def constants_for(
     file = cache_dir() / f"{key}.json"
     if not use_cache:
         return _estimate(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)[0]
-    cached = _load(file)
-    if cached is not None:
-        return cached
-    # the processes of one run plan at once: one computes, the others wait for its file
-    with computing(file):
-        cached = _load(file)
-        if cached is not None:
-            return cached
+
+    def compute() -> RobotConstants:
         rc, name = _estimate(path, n_samples=n_samples, seed=seed, margin=margin, refine=refine)
         store_json(file, {"urdf": str(path), "robot": name, "constants": rc.to_dict()})
-    return rc
+        return rc
+
+    return compute_once(file, lambda: _load(file), compute)
+
+
+def compute_once(file: pathlib.Path, load: Callable[[], T | None], compute: Callable[[], T]) -> T:
+    """A cached value: ``load()`` (None: a miss), else ``compute()``, which stores it in
+    ``file``. The processes of one run plan at once, so a miss is computed under
+    ``computing(file)``: one computes, the others wait and then ``load`` its file."""
+    got = load()
+    if got is not None:
+        return got
+    with computing(file):
+        got = load()
+        return got if got is not None else compute()
 
 
 def _estimate(path: pathlib.Path, *, n_samples: int, seed: int, margin: float,
