@@ -32,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -135,16 +136,22 @@ def zenoh_figures(n: int, fifo: bool = False) -> dict[str, float]:
                 out[f"put {label}: calling thread"] = t_thr / n * 1e6
                 if not gap:
                     out[f"put {label}: process"] = c / n * 1e6
+
+            def one_khz(at_tick: Callable[[], object]) -> float:
+                """CPU of this process per tick (us) of a 1 kHz loop: at each deadline
+                ``at_tick()``, then one put."""
+                t0, c0 = time.monotonic_ns(), _cpu_s()
+                for k in range(n):
+                    left = t0 + k * 1_000_000 - time.monotonic_ns()
+                    if left > 0:
+                        time.sleep(left / 1e9)
+                    at_tick()
+                    pub.put(payload)
+                return (_cpu_s() - c0) / n * 1e6
+
             # 4. the 1 kHz receive-one / send-one loop (received on Zenoh's thread)
-            t0 = time.monotonic_ns()
-            g0, c0 = got[0], _cpu_s()
-            for k in range(n):
-                due = t0 + k * 1_000_000
-                left = due - time.monotonic_ns()
-                if left > 0:
-                    time.sleep(left / 1e9)
-                pub.put(payload)
-            out["1 kHz loop, 1 in + 1 out, no work: process"] = (_cpu_s() - c0) / n * 1e6
+            g0 = got[0]
+            out["1 kHz loop, 1 in + 1 out, no work: process"] = one_khz(lambda: None)
             out["messages received per tick"] = (got[0] - g0) / n
             # 5. the same loop taking the sample from Zenoh's channel at the tick (no Python on
             # Zenoh's thread: how a wall site reads since issue 15 session 6, link.Mailbox pull)
@@ -153,21 +160,15 @@ def zenoh_figures(n: int, fifo: bool = False) -> dict[str, float]:
             time.sleep(0.05)
             while sub.try_recv() is not None:  # what queued while it was declared
                 pass
-            pulled = 0
-            t0 = time.monotonic_ns()
-            c0 = _cpu_s()
-            for k in range(n):
-                due = t0 + k * 1_000_000
-                left = due - time.monotonic_ns()
-                if left > 0:
-                    time.sleep(left / 1e9)
+            pulled = [0]
+
+            def pull() -> None:
                 while (smp := sub.try_recv()) is not None:
                     smp.payload.to_bytes()
-                    pulled += 1
-                pub.put(payload)
-            out["1 kHz loop, 1 pulled at the tick + 1 out, no work: process"] = \
-                (_cpu_s() - c0) / n * 1e6
-            out["messages pulled per tick"] = pulled / n
+                    pulled[0] += 1
+
+            out["1 kHz loop, 1 pulled at the tick + 1 out, no work: process"] = one_khz(pull)
+            out["messages pulled per tick"] = pulled[0] / n
         finally:
             peer.terminate()
             peer.wait(10.0)
