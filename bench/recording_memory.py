@@ -14,6 +14,9 @@ messages, as the middleman reports them), the ticks shifted on each round. What 
   Rerun's ``FileSink(write_footer=False)`` (the SDK keeps the footer's manifest in memory until
   the file is closed: what is left without it is not the footer's). ``MODE@TICKS`` holds
   batches for ``TICKS`` instead (``file@10000``: the hold before session 7).
+- ``MODE:sdk``: the same with the Rerun SDK's allocator at its own default
+  (``MIMALLOC_PURGE_DELAY=1000``, mimalloc 3's) instead of ``teleop.recording.SDK_ALLOCATOR``
+  (session 8): ``--modes file,file:sdk`` is that A/B.
 
 Growth is from the end of round 2 (after the first coalesced flushes) to the last round, per
 1000 ticks of telemetry (= per second of a 1 kHz run). The 10-minute wall soak
@@ -48,11 +51,12 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
     from teleop.plan import make_plan
     from teleop.scenario import parse_scenario
 
-    mode, _, hold = mode.partition("@")
+    mode, _, hold = mode.partition(":")[0].partition("@")
     demo = ROOT / "scenarios" / "demo.toml"
     plan = make_plan(parse_scenario(demo.read_text(), overrides={"run.duration_s": seconds},
                                     path=demo))
     view = run_single(plan).view  # no thread has started yet: the engine is this thread
+    assert view is not None, "the in-process run kept no view"
     ms, ss, n = view.master, view.slave, len(view.t)
     rec = writer.Recorder(save=out, run_id="mem", out=io.StringIO(), coalesce_ticks=(
         int(hold) if hold else writer.COALESCE_TICKS if mode == "live" else None),
@@ -94,7 +98,7 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--modes", default="file,live,nofooter",
-                    help="comma-separated: file, live, nofooter, each optionally @TICKS")
+                    help="comma-separated: file, live, nofooter, each optionally @TICKS, then :sdk")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -108,10 +112,12 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         for rep in range(a.reps):
             for mode in modes if rep % 2 == 0 else modes[::-1]:
+                env = dict(os.environ, **({"MIMALLOC_PURGE_DELAY": "1000"}
+                                          if mode.endswith(":sdk") else {}))
                 p = subprocess.run(
                     [sys.executable, __file__, "--child", mode, "--rounds", str(a.rounds),
-                     "--seconds", str(a.seconds), "--out", str(Path(d) / f"{mode}.rrd")],
-                    cwd=ROOT, capture_output=True, text=True, timeout=1800)
+                     "--seconds", str(a.seconds), "--out", str(Path(d) / "out.rrd")],
+                    cwd=ROOT, capture_output=True, text=True, timeout=1800, env=env)
                 if p.returncode:
                     print(f"{mode}: exit {p.returncode}: {p.stderr[-800:]}")
                     return 1

@@ -17,9 +17,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import rerun.blueprint as rrb
-
 from teleop.recording import entities as ent
+from teleop.recording.sdk import rrb
 
 #: every dashboard opens on the simulated-time timeline
 _TIME = ent.SIM_TIME

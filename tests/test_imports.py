@@ -143,3 +143,31 @@ def test_the_command_line_parser_loads_no_design_lab_or_plotting():
             "'teleop.lab', 'teleop.theory.design', 'matplotlib')))))\n")
     loaded = loaded_by(code)
     assert loaded == "", f"the parser loads {loaded}"
+
+
+def test_the_rerun_sdk_is_imported_only_through_teleop_recording_sdk():
+    """``teleop.recording.sdk`` loads the SDK with its allocator's settings (mimalloc reads them
+    once, when it loads): a module that imported ``rerun`` itself could load it first, without
+    them (the launcher's memory growth of issue 14)."""
+    files = sorted(p for pkg in ("teleop", "dashboards", *PROCESSES)
+                   for p in (ROOT / pkg).rglob("*.py"))
+    bad = [str(p.relative_to(ROOT)) for p in files
+           if p != ROOT / "teleop" / "recording" / "sdk.py"
+           and {"rerun", "rerun_bindings"} & imported_modules(p)]
+    assert bad == []
+
+
+def test_a_run_without_a_recording_does_not_load_the_rerun_sdk(tmp_path):
+    """Start-up (issue 15): the SDK costs ~0.35 s of a process's start on this machine; a run
+    that records nothing (`teleop run` without a sink, either engine's launcher) never loads
+    it. Seen through ``-X importtime``, whatever way the command leaves."""
+    p = subprocess.run([sys.executable, "-X", "importtime", "-c",
+                        "from teleop.cli.main import entry; entry()", "run",
+                        str(ROOT / "scenarios" / "demo.toml"), "--engine", "inproc",
+                        "--duration", "0.05", "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    loaded = {line.rsplit("|", 1)[-1].strip() for line in p.stderr.splitlines()
+              if line.startswith("import time:")}
+    assert "teleop.cli.run" in loaded or "teleop.cli.inproc" in loaded  # the premise
+    assert not {"rerun", "rerun_bindings"} & loaded

@@ -15,6 +15,8 @@ import argparse
 import io
 import json
 import math
+import os
+import re
 import threading
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -533,6 +535,41 @@ def test_a_recording_process_keeps_flush_sized_arrays_off_its_heap(tmp_path: Pat
         got[mode] = p.stdout.split()
     assert got["nofix"] == ["False", "False"]  # the premise: glibc's dynamic threshold
     assert got["fix"] == ["False", "True"]
+
+
+def _purge_delays(stderr: str) -> list[str]:
+    """The value of mimalloc's ``purge_delay`` that each of its instances read when it loaded,
+    from its ``MIMALLOC_VERBOSE`` start-up lines."""
+    return re.findall(r"^(?:mimalloc: )?option 'purge_delay': (\S+)", stderr, re.M)
+
+
+def test_a_recording_launcher_loads_the_sdk_with_its_allocator_returning_freed_pages(
+        tmp_path: Path) -> None:
+    """``teleop.recording.sdk.SDK_ALLOCATOR``: the launcher of a recorded run loads the Rerun SDK
+    with mimalloc's purge delay at 0 (every mimalloc instance in the process read it), and does
+    not hand it to its children (the environment is as it was once the SDK is loaded); a value
+    the user set wins."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MIMALLOC_")}
+    run = [sys.executable, "-c", "from teleop.cli.main import entry; entry()", "run",
+           str(ROOT / "scenarios" / "demo.toml"), "--engine", "inproc", "--duration", "0.05",
+           "--save", str(tmp_path / "a.rrd"), "--quiet"]
+    p = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       env=dict(env, MIMALLOC_VERBOSE="1"))
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = _purge_delays(p.stderr)
+    assert got and set(got) == {"0"}, p.stderr[-2000:]
+    probe = ("import os, teleop.recording.sdk; "
+             "print(os.environ.get('MIMALLOC_PURGE_DELAY'))")
+    for given, seen, after in ((None, "0", "None"), ("250", "250", "250")):
+        e = dict(env, MIMALLOC_VERBOSE="1", **({"MIMALLOC_PURGE_DELAY": given} if given else {}))
+        p = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60, env=e)
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert set(_purge_delays(p.stderr)) == {seen}
+        assert p.stdout.split() == [after]
 
 
 def test_a_last_report_of_rejects_only_is_the_count_read_back(tmp_path: Path, plan: Plan) -> None:

@@ -67,7 +67,7 @@ def _cache_dir() -> Path:
 
 
 def _check_recording(path: Path) -> None:
-    from rerun.chunk import RrdReader
+    from teleop.recording.sdk import RrdReader
 
     if not path.is_file():
         raise ConfigError(f"{path}: no such recording")

@@ -1,5 +1,7 @@
 """The Rerun room: the viewer process, the recording writer and the reader of recordings.
 
+- ``sdk``: the Rerun SDK itself, loaded with its allocator's settings (every module here uses
+  it through this one)
 - ``entities``: the entity paths and timelines (what loggers and dashboards agree on)
 - ``viewer``: the ``rerun`` binary, a web viewer served on loopback, merging per-process files
 - ``writer``: ``Recorder`` (one process's recording) and ``AsyncRecorder`` (off the loop),

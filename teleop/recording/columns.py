@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa  # type: ignore[import-untyped]
-import rerun as rr
 
 from teleop.observe.telemetry import Arr, SiteTrace
 from teleop.recording import entities as ent
+from teleop.recording.sdk import rr
 
 Rgb = tuple[int, int, int]
 

@@ -8,11 +8,11 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-import rerun as rr
 
 from teleop.net.counts import ReleaseCounts
 from teleop.recording import entities as ent
 from teleop.recording.columns import Columns
+from teleop.recording.sdk import rr
 
 _COUNT_COLORS = [(31, 119, 180), (214, 39, 40), (255, 127, 14), (148, 103, 189),
                  (127, 127, 127)]

@@ -23,7 +23,7 @@ class RecordingError(ConfigError, ValueError):
 def open_rrd(path: str | Path, recording_id: str | None = None) -> tuple[Any, Any, Path]:
     """``(reader, store, path)``: the file's reader and the recording asked for (the first one
     where ``recording_id`` is None)."""
-    from rerun.chunk import RrdReader
+    from teleop.recording.sdk import RrdReader
 
     p = Path(path)
     if not p.is_file():

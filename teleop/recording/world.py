@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from teleop.observe.telemetry import Arr, SiteTrace
 from teleop.recording import entities as ent
 from teleop.recording.columns import COLORS, Columns
+from teleop.recording.sdk import rr
 from teleop.robot.geometry import quat_x_to, wall_plane
 
 #: 3D joint poses per second of simulated time (the plots get every tick)

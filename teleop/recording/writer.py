@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rerun as rr
 
 from teleop import __version__
 from teleop.lifecycle import need_teardown
@@ -38,6 +37,7 @@ from teleop.observe.telemetry import Arr, JointView, SiteTrace
 from teleop.recording import entities as ent
 from teleop.recording.columns import Columns, concat, json_default, ns
 from teleop.recording.network import NetLog, NetPiece
+from teleop.recording.sdk import rr
 from teleop.recording.series import log_joint, log_site
 from teleop.recording.viewer import SPAWN_PORT, ViewerServer, has_display, reachable
 from teleop.recording.world import WORLD_RATE_HZ, World
@@ -46,12 +46,12 @@ from teleop.recording.world import WORLD_RATE_HZ, World
 #: carries its schema (~1.5 KB), so 100-tick batches would cost ~10x more per tick
 COALESCE_TICKS = 1000
 MAX_LATENCY_S = 0.5  # ... or this long (wall) after the first held batch, for a live viewer
-#: With only a file to write (no viewer to keep current), batches are held longer: the Rerun
-#: SDK's own allocator grows with the number of chunks sent (not only its footer's index: a
-#: footerless file grows as much), so the chunk rate drives the recording process's memory
-#: growth (bench/README "Soak"): ~165 chunks/s at the live coalescing above (~60 entities),
-#: ~2 chunks/s at these (a 1 kHz wall run, launcher RSS from t = 60 s: +0.040 MiB/s at 10 s,
-#: +0.025 at 30 s). What a killed (SIGKILL) process loses of its file is at most this much more.
+#: With only a file to write (no viewer to keep current), batches are held longer: fewer chunks
+#: (~165 chunks/s at the live coalescing above, ~60 entities; ~2 chunks/s at these) cost the
+#: Rerun SDK less CPU and memory. Before ``sdk.SDK_ALLOCATOR``, what its allocator kept grew
+#: with the chunk rate (a 1 kHz wall run, launcher RSS from t = 60 s: +0.040 MiB/s at a 10 s
+#: hold, +0.025 at 30 s; bench/README "Soak"). What a killed (SIGKILL) process loses of its
+#: file is at most this much more.
 FILE_COALESCE_TICKS = 30_000
 FILE_MAX_LATENCY_S = 30.0
 #: ... or once this much telemetry is held for one key (a site, the joined view): what the hold
