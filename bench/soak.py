@@ -39,6 +39,20 @@ ROOT = Path(__file__).resolve().parents[1]
 ROLES = ("launcher", "netem", "master_site", "slave_site")
 
 
+def rss_parts_kib(pid: int) -> tuple[int, int]:
+    """The anonymous and the file-backed parts of a process's resident memory (KiB): a step in
+    the second is code and mapped files paged in, not the process's own allocations."""
+    got = {"RssAnon:": 0, "RssFile:": 0}
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            key = line.split(maxsplit=1)[0] if line else ""
+            if key in got:
+                got[key] = int(line.split()[1])
+    except OSError:
+        pass
+    return got["RssAnon:"], got["RssFile:"]
+
+
 def open_fds(pid: int) -> int:
     try:
         return len(os.listdir(f"/proc/{pid}/fd"))
@@ -51,7 +65,10 @@ def pids_of(run_id: str) -> dict[str, int]:
     return {m: p for m, p in found.items() if p is not None}
 
 
-def growth(samples: list[tuple[float, dict[str, tuple[int, int]]]], warmup_s: float) -> None:
+Sample = tuple[int, int, tuple[int, int]]  # RSS KiB, open fds, (anon, file) KiB
+
+
+def growth(samples: list[tuple[float, dict[str, Sample]]], warmup_s: float) -> None:
     first = next((s for t, s in samples if t >= warmup_s and len(s) == len(ROLES)), None)
     last = next((s for t, s in reversed(samples) if len(s) == len(ROLES)), None)
     if first is None or last is None:
@@ -60,11 +77,12 @@ def growth(samples: list[tuple[float, dict[str, tuple[int, int]]]], warmup_s: fl
     t0 = next(t for t, s in samples if s is first)
     t1 = next(t for t, s in reversed(samples) if s is last)
     print(f"\ngrowth from t = {t0:.0f} s to t = {t1:.0f} s (after a {warmup_s:.0f} s warm-up):")
-    print(f"  {'process':12s} {'RSS MiB':>17s} {'growth':>8s} {'fds':>9s}")
+    print(f"  {'process':12s} {'RSS MiB':>17s} {'growth':>8s} {'fds':>9s}   of which MiB")
     for k in ROLES:
-        (r0, f0), (r1, f1) = first[k], last[k]
+        (r0, f0, (a0, m0)), (r1, f1, (a1, m1)) = first[k], last[k]
         g = (r1 - r0) / r0 if r0 else float("nan")
-        print(f"  {k:12s} {r0 / 1024:8.1f} {r1 / 1024:8.1f} {g:+8.2%} {f0:4d} {f1:4d}")
+        print(f"  {k:12s} {r0 / 1024:8.1f} {r1 / 1024:8.1f} {g:+8.2%} {f0:4d} {f1:4d}   "
+              f"anon {(a1 - a0) / 1024:+.1f}, file {(m1 - m0) / 1024:+.1f}")
     # what a warm-up cannot hide: the trend of the second half (a bounded process is flat there,
     # whatever steps it took to reach its working size, e.g. the recording's 30 s hold)
     half = [(t, s) for t, s in samples if t >= (t0 + t1) / 2 and len(s) == len(ROLES)]
@@ -104,7 +122,7 @@ def main() -> int:
             cmd += ["--save", str(rrd)]
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                              text=True)
-        samples: list[tuple[float, dict[str, tuple[int, int]]]] = []
+        samples: list[tuple[float, dict[str, Sample]]] = []
         t0 = time.monotonic()
         print(f"\n{'t_s':>6s} " + " ".join(f"{k + ' MiB/fds':>22s}" for k in ROLES))
         try:
@@ -114,7 +132,7 @@ def main() -> int:
                     break
                 procs = pids_of(run_id)
                 procs["launcher"] = p.pid
-                row = {k: (rss_kib(v), open_fds(v)) for k, v in procs.items()}
+                row = {k: (rss_kib(v), open_fds(v), rss_parts_kib(v)) for k, v in procs.items()}
                 t = time.monotonic() - t0
                 samples.append((t, row))
                 print(f"{t:6.0f} " + " ".join(
