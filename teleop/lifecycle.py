@@ -45,6 +45,7 @@ def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
     The first signal sets the returned Event; loops poll it and exit cleanly (closing Zenoh).
     A second signal raises KeyboardInterrupt when `second_raises`, for a loop that does not poll.
     """
+    global _stop
     stop = threading.Event()
 
     def handler(signum: int, _frame: FrameType | None) -> None:
@@ -54,7 +55,20 @@ def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    _stop = stop
     return stop
+
+
+#: the flag ``install_signal_handlers`` made for this process (None before)
+_stop: threading.Event | None = None
+
+
+def leave_if_stopping(doing: str) -> None:
+    """For a wait before any loop polls the stop flag (a process planning, waiting for another
+    one's cache file): raise KeyboardInterrupt once this process was asked to stop, by a signal
+    or its lifeline, so that the first Ctrl-C ends the wait as it ends a loop."""
+    if _stop is not None and _stop.is_set():
+        raise KeyboardInterrupt(f"stopped while {doing}")
 
 
 #: set by whatever could not finish its own closing (a recording whose flush failed): the

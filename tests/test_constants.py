@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import time
@@ -310,3 +311,42 @@ def test_a_lock_held_too_long_is_waited_out(tmp_path: pathlib.Path) -> None:
         assert 0.3 <= time.monotonic() - t < 5.0
     with rcmod.computing(f, wait_s=0.0) as held3:
         assert held3
+
+
+_WAITER = """
+import pathlib, sys
+import teleop.robot.constants as rc
+from teleop.lifecycle import install_signal_handlers
+
+install_signal_handlers()
+print("waiting", flush=True)
+try:
+    with rc.computing(pathlib.Path(sys.argv[1]), wait_s=60.0) as held:
+        print("held", held, flush=True)
+except KeyboardInterrupt as e:
+    print("interrupted:", e, flush=True)
+    sys.exit(130)
+"""
+
+
+def test_the_first_ctrl_c_ends_a_wait_for_another_process_s_cache_file(
+        tmp_path: pathlib.Path) -> None:
+    """A site started by hand while another process computes the same constants waits for its
+    file (up to ``LOCK_WAIT_S``); the first SIGINT ends that wait as it ends a loop (the stop
+    flag, ``leave_if_stopping``), not only a second one."""
+    f = tmp_path / "x.json"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    with rcmod.computing(f) as held:
+        assert held
+        p = subprocess.Popen([sys.executable, "-c", _WAITER, str(f)], cwd=root,
+                             stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout is not None and p.stdout.readline().strip() == "waiting"
+            p.send_signal(signal.SIGINT)
+            out = p.communicate(timeout=20)[0]
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert p.returncode == 130
+    assert out.strip() == "interrupted: stopped while waiting for x.json"

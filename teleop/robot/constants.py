@@ -21,6 +21,7 @@ from typing import TypeVar
 
 import numpy as np
 
+from teleop.lifecycle import leave_if_stopping
 from teleop.robot.arm import Robot, resolve_urdf
 from teleop.theory.constants import N_ITERS, N_STARTS, RobotConstants, estimate_constants
 
@@ -141,6 +142,7 @@ def computing(file: pathlib.Path, wait_s: float = LOCK_WAIT_S) -> Iterator[bool]
                 held = True
                 break
             except BlockingIOError:
+                leave_if_stopping(f"waiting for {file.name}")
                 if time.monotonic() >= deadline:
                     held = False
                     break
