@@ -13,7 +13,9 @@ messages, as the middleman reports them), the ticks shifted on each round. What 
   viewer is fed too (``COALESCE_TICKS``: 10x more chunks); ``nofooter`` is ``file`` with
   Rerun's ``FileSink(write_footer=False)`` (the SDK keeps the footer's manifest in memory until
   the file is closed: what is left without it is not the footer's). ``MODE@TICKS`` holds
-  batches for ``TICKS`` instead (``file@10000``: the hold before session 7).
+  batches for ``TICKS`` instead (``file@10000``: the hold before session 7). ``both`` is a
+  viewer fed and a file written (``--serve --save``): a ``rerun`` gRPC server on loopback,
+  saving what it receives, is the viewer (its memory is its own process's, not counted).
 - ``MODE:sdk``: the same with the Rerun SDK's allocator at its own default
   (``MIMALLOC_PURGE_DELAY=1000``, mimalloc 3's) instead of ``teleop.recording.SDK_ALLOCATOR``
   (session 8): ``--modes file,file:sdk`` is that A/B.
@@ -58,9 +60,21 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
     view = run_single(plan).view  # no thread has started yet: the engine is this thread
     assert view is not None, "the in-process run kept no view"
     ms, ss, n = view.master, view.slave, len(view.t)
-    rec = writer.Recorder(save=out, run_id="mem", out=io.StringIO(), coalesce_ticks=(
-        int(hold) if hold else writer.COALESCE_TICKS if mode == "live" else None),
-        write_footer=mode != "nofooter")
+    viewer = None
+    if mode == "both":
+        from teleop.recording.viewer import free_port, rerun_cli_path, wait_port
+
+        port = free_port("127.0.0.1")
+        srv = subprocess.Popen([str(rerun_cli_path()), "--bind", "127.0.0.1", "--port",
+                                str(port), "--save", str(out.with_suffix(".viewer.rrd"))],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        wait_port("127.0.0.1", port, 30.0, srv)
+        viewer = f"rerun+http://127.0.0.1:{port}/proxy"
+    rec = writer.Recorder(save=out, viewer=viewer, run_id="mem", out=io.StringIO(),
+                          coalesce_ticks=(int(hold) if hold else writer.COALESCE_TICKS
+                                          if mode == "live" else None),
+                          write_footer=mode != "nofooter")
     rec.log_metadata(plan)
     rec.log_world(plan)
 
@@ -89,6 +103,9 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
         rec.rec.flush()
         after.append(rss_kib(os.getpid()) / 1024)
     rec.close()
+    if viewer is not None:
+        srv.terminate()
+        srv.wait(30)
     print(" ".join(f"{x:.2f}" for x in after))
 
 
@@ -98,7 +115,8 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--modes", default="file,live,nofooter",
-                    help="comma-separated: file, live, nofooter, each optionally @TICKS, then :sdk")
+                    help="comma-separated: file, live, nofooter, both, each optionally @TICKS, "
+                    "then :sdk")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args()

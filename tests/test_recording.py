@@ -442,6 +442,51 @@ def test_a_file_only_recording_coalesces_longer_than_a_live_one(tmp_path: Path, 
                                   read_recording(runs["short"]).sites["master"]["q"])
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # what the viewer saved, at SIGINT
+def test_a_file_beside_a_viewer_gets_the_file_s_coalescing(
+        tmp_path: Path, plan: Plan, view: JointView, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A viewer fed and a file written (``--serve --save``): the viewer is kept current (its
+    batches at ``COALESCE_TICKS``, here a quarter of the run), the file gets its own stream at
+    the file's coalescing (one chunk per entity: its footer index, kept in memory until close,
+    grows with the chunks), and both get the same rows and metadata. The viewer is a real
+    ``rerun`` gRPC server on loopback saving what it receives."""
+    import signal
+    import subprocess
+
+    import teleop.recording.writer as writer
+    from teleop.recording.viewer import free_port, rerun_cli_path, wait_port
+
+    monkeypatch.setattr(writer, "COALESCE_TICKS", 250)
+    port = free_port("127.0.0.1")
+    got, path = tmp_path / "viewer.rrd", tmp_path / "file.rrd"
+    srv = subprocess.Popen([str(rerun_cli_path()), "--bind", "127.0.0.1", "--port", str(port),
+                            "--save", str(got)], stdin=subprocess.DEVNULL,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_port("127.0.0.1", port, 30.0, srv)
+        with Recorder(viewer=f"rerun+http://127.0.0.1:{port}/proxy", save=path, run_id="both",
+                      out=io.StringIO()) as rec:
+            assert rec.live and rec.coalesce_ticks == 250
+            log_run(rec, plan, view)
+    finally:
+        srv.send_signal(signal.SIGINT)
+        try:
+            srv.wait(30)
+        except subprocess.TimeoutExpired:
+            srv.kill()
+            srv.wait()
+    q, n = ent.site_vector("master", "q"), len(view.t)
+    assert n > 250  # the premise: the viewer's coalescing cuts the run
+    assert _timeline_chunks(path, q) == 1
+    assert _timeline_chunks(got, q) >= math.ceil(n / 250)
+    for p in (path, got):
+        assert _rows(_chunks(p)[q]) == n
+    a, b = read_recording(path), read_recording(got)
+    np.testing.assert_array_equal(a.sites["master"]["q"], b.sites["master"]["q"])
+    np.testing.assert_array_equal(a.sites["slave"]["q"], b.sites["slave"]["q"])
+    assert a.run == b.run and a.run["run_id"] == "both"
+
+
 def _series(path: Path, entity: str) -> np.ndarray:
     """An entity's Scalars on the timeline, in tick order, as written."""
     from teleop.recording.rrd import rows_of

@@ -109,13 +109,96 @@ def _only(trace: SiteTrace, keys: Iterable[str]) -> SiteTrace:
                      {k: trace.cols[k] for k in keys if k in trace.cols})
 
 
+class _Lane:
+    """One recording stream and what it holds before it sends: a recorder has one, or two when
+    it feeds a viewer and a file (each at its own coalescing: the viewer kept current, the file
+    in few chunks, whose footer index the SDK keeps in memory until close)."""
+
+    def __init__(self, rec: rr.RecordingStream, *, coalesce_ticks: int, max_latency_s: float,
+                 hold_bytes: int, world_rate_hz: float, say: Callable[[str], None]) -> None:
+        self.rec = rec
+        self.coalesce_ticks = coalesce_ticks
+        self.max_latency_s = max_latency_s
+        self.hold_bytes = hold_bytes
+        self.cols = Columns(rec)
+        self.world = World(self.cols, world_rate_hz, say)
+        self.net = NetLog(self.cols)
+        self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
+        self._pending_joint: list[tuple[JointView, Any]] = []
+        self._pending_net: dict[str, list[tuple[NetPiece, float]]] = {}
+        #: per held key (a site, "joint", "net/<direction>"): [since (monotonic s), ticks, bytes]
+        self._held: dict[str, list[float]] = {}
+
+    def site(self, trace: SiteTrace, wall: Arr | None, dt: float, plan: Any) -> None:
+        self._pending_site.setdefault(trace.site, []).append((trace, wall, dt))
+        if self._hold(trace.site, len(trace), _nbytes(trace)):
+            self._flush_site(trace.site, plan)
+
+    def joint(self, view: JointView, plan: Any) -> None:
+        self._pending_joint.append((view, plan))
+        if self._hold("joint", len(view.t), _nbytes(view.master) + _nbytes(view.slave)):
+            self._flush_joint()
+
+    def net_records(self, direction: str, records: Any, dt: float) -> None:
+        piece = self.net.take(direction, records)
+        self._pending_net.setdefault(direction, []).append((piece, dt))
+        if self._hold(f"net/{direction}", piece.records):
+            self._flush_net(direction)
+
+    def flush_held(self, plan: Any) -> None:
+        for site in list(self._pending_site):
+            self._flush_site(site, plan)
+        self._flush_joint()
+        for direction in list(self._pending_net):
+            self._flush_net(direction)
+
+    def _hold(self, key: str, ticks: int, nbytes: int = 0) -> bool:
+        """One more batch held for ``key``: whether its hold is due (``coalesce_ticks`` ticks,
+        ``hold_bytes`` or ``max_latency_s`` since its first batch). The flush drops the tally."""
+        now = time.monotonic()
+        h = self._held.setdefault(key, [now, 0, 0])
+        h[1] += ticks
+        h[2] += nbytes
+        return h[1] >= self.coalesce_ticks or h[2] >= self.hold_bytes or \
+            now - h[0] >= self.max_latency_s
+
+    def _flush_site(self, site: str, plan: Any) -> None:
+        self._held.pop(site, None)
+        held = self._pending_site.pop(site, [])
+        if not held:
+            return
+        trace, wall = concat([t for t, _, _ in held], [w for _, w, _ in held])
+        dt = held[0][2]
+        log_site(self.cols, trace, dt, wall, plan)
+        self.world.log_poses(trace, dt, wall)
+
+    def _flush_net(self, direction: str) -> None:
+        self._held.pop(f"net/{direction}", None)
+        held = self._pending_net.pop(direction, [])
+        if held:
+            self.net.log(direction, [r for r, _ in held], held[0][1])
+
+    def _flush_joint(self) -> None:
+        self._held.pop("joint", None)
+        held, self._pending_joint = self._pending_joint, []
+        if not held:
+            return
+        m, _ = concat([v.master for v, _ in held], [None] * len(held))
+        s, _ = concat([v.slave for v, _ in held], [None] * len(held))
+        view = JointView(m, s, held[0][0].dt_s, sum(v.missing_ticks for v, _ in held))
+        log_joint(self.cols, view, held[-1][1])
+
+
 class Recorder:
     """One process's view of a run's recording.
 
     Sinks (any combination): ``save`` a file, ``viewer`` a running viewer's gRPC URL, ``spawn`` a
     native viewer (only where a display exists; otherwise a message and nothing else), ``serve``
     a web viewer on loopback (True) or on the given bind address (its URL is printed and in
-    ``web_url``). With no sink the recorder is disabled and every method is a no-op.
+    ``web_url``). With no sink the recorder is disabled and every method is a no-op. Batches
+    are held before they are sent: for a viewer up to ``COALESCE_TICKS`` / ``MAX_LATENCY_S``,
+    for a file alone up to ``FILE_COALESCE_TICKS`` / ``FILE_MAX_LATENCY_S`` / ``hold_bytes``;
+    a file beside a viewer has its own stream at the file's coalescing (``_Lane``).
     ``blueprint``: an ``rrb.Blueprint`` (the command line takes it from the ``dashboards``
     package) or the path of an ``.rbl`` file, sent as the default.
     """
@@ -130,11 +213,6 @@ class Recorder:
         self.recording_id = recording_id or self.run_id
         self.role = role
         self.world_rate_hz = world_rate_hz
-        self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
-        self._pending_joint: list[tuple[JointView, Any]] = []
-        self._pending_net: dict[str, list[tuple[NetPiece, float]]] = {}
-        #: per held key (a site, "joint", "net/<direction>"): [since (monotonic s), ticks, bytes]
-        self._held: dict[str, list[float]] = {}
         self._out = out if out is not None else sys.stderr
         self.server: ViewerServer | None = None
         self.spawned = False
@@ -145,39 +223,52 @@ class Recorder:
         self._lock = threading.Lock()
         self._closed = False
 
-        sinks = self._sinks(viewer=viewer, spawn=spawn, serve=serve, write_footer=write_footer)
-        self.enabled = bool(sinks)
-        #: a viewer is fed (not only a file): batches are sent at the live coalescing
-        self.live = len(sinks) > (self.save_path is not None)
+        file_sinks, viewer_sinks = self._sinks(viewer=viewer, spawn=spawn, serve=serve,
+                                               write_footer=write_footer)
+        self.enabled = bool(file_sinks or viewer_sinks)
+        #: a viewer is fed (not only a file): its batches are sent at the live coalescing
+        self.live = bool(viewer_sinks)
         self.coalesce_ticks = max(1, int(coalesce_ticks if coalesce_ticks is not None else (
             COALESCE_TICKS if self.live else FILE_COALESCE_TICKS)))
         self.max_latency_s = float(max_latency_s if max_latency_s is not None else (
             MAX_LATENCY_S if self.live else FILE_MAX_LATENCY_S))
         self.hold_bytes = int(hold_bytes if hold_bytes is not None else FILE_HOLD_BYTES)
+        #: one stream per coalescing: the viewers', then the file's (only when a viewer is fed
+        #: too: at the live coalescing the file's footer index, kept in memory until close,
+        #: grew ~74 MiB per 1000 s of a 1 kHz run, bench/README "Soak, session 8")
+        self._lanes: list[_Lane] = []
         # only when enabled (a disabled stream warns on every call)
         self.rec: rr.RecordingStream
-        self._cols: Columns
-        self._world: World
-        self._net: NetLog
         if not self.enabled:
             return
         steady_heap()
-        self.rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
-        self._cols = Columns(self.rec)
-        self._world = World(self._cols, world_rate_hz, self._say)
-        self._net = NetLog(self._cols)
         bp = None if blueprint is None or isinstance(blueprint, str | Path) else blueprint
-        self.rec.set_sinks(*sinks, default_blueprint=bp)
-        if isinstance(blueprint, str | Path):
-            self.rec.log_file_from_path(Path(blueprint))
-        self.rec.send_recording_name(self.run_id)
+        for sinks, ticks, latency in (
+                (viewer_sinks, self.coalesce_ticks, self.max_latency_s),
+                (file_sinks, coalesce_ticks if coalesce_ticks is not None else
+                 FILE_COALESCE_TICKS, max_latency_s if max_latency_s is not None else
+                 FILE_MAX_LATENCY_S)):
+            if not sinks:
+                continue
+            rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
+            rec.set_sinks(*sinks, default_blueprint=bp)
+            if isinstance(blueprint, str | Path):
+                rec.log_file_from_path(Path(blueprint))
+            rec.send_recording_name(self.run_id)
+            self._lanes.append(_Lane(
+                rec, coalesce_ticks=max(1, int(ticks)), max_latency_s=float(latency),
+                hold_bytes=self.hold_bytes, world_rate_hz=world_rate_hz,
+                say=self._say if not self._lanes else lambda _m: None))
+        self.rec = self._lanes[0].rec
 
     def _sinks(self, *, viewer: str | None, spawn: bool, serve: bool | str,
-               write_footer: bool) -> list[Any]:
+               write_footer: bool) -> tuple[list[Any], list[Any]]:
+        """The file's sink and the viewers' sinks."""
+        files: list[Any] = []
         sinks: list[Any] = []
         if self.save_path is not None:
             self.save_path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.save_path), write_footer=write_footer))
+            files.append(rr.FileSink(str(self.save_path), write_footer=write_footer))
         if viewer:
             # a GrpcSink to nobody blocks set_sinks ~5 s and close ~6 s: probe first
             if reachable(viewer):
@@ -203,7 +294,7 @@ class Recorder:
             self.server = ViewerServer(bind=bind)
             sinks.append(rr.GrpcSink(self.server.grpc_url))
             self._say(f"rerun: web viewer at {self.server.web_url}")
-        return sinks
+        return files, sinks
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -223,12 +314,10 @@ class Recorder:
         if not self.enabled:
             return
         with self._lock:
-            for site in list(self._pending_site):
-                self._flush_site(site)
-            self._flush_joint()
-            for direction in list(self._pending_net):
-                self._flush_net(direction)
-        self.rec.flush(timeout_sec=timeout_s)
+            for lane in self._lanes:
+                lane.flush_held(self.plan)
+        for lane in self._lanes:
+            lane.rec.flush(timeout_sec=timeout_s)
 
     def close(self, *, keep_serving: bool = False) -> None:
         """Flush and close the sinks (the file gets its footer). A served viewer is stopped
@@ -246,7 +335,8 @@ class Recorder:
                 self._say(f"rerun: the recording could not be flushed ({type(e).__name__}: "
                           f"{e});{where}")
                 need_teardown("recording not flushed")
-            self.rec.disconnect()
+            for lane in self._lanes:
+                lane.rec.disconnect()
         if self.server is not None and not keep_serving:
             self.server.stop()
 
@@ -270,7 +360,8 @@ class Recorder:
         if not self.enabled:
             return
         dt = dt_s or self.dt_s or 1.0
-        self._cols.events(kind, np.array([tick], np.int64), dt, [text], level)
+        for lane in self._lanes:
+            lane.cols.events(kind, np.array([tick], np.int64), dt, [text], level)
 
     def log_metadata(self, plan: Any, *, overrides: Mapping[str, Any] | None = None,
                      extra: Mapping[str, Any] | None = None) -> None:
@@ -296,14 +387,15 @@ class Recorder:
             "tau_h_max": sc.operator.tau_max_nm, "tau_e_max": sc.environment.tau_max_nm,
         }
         run.update(extra or {})
-        self.rec.log(ent.META_SCENARIO, _text(ls.text), static=True)
-        self.rec.log(ent.META_SCENARIO_EFFECTIVE, _text(sc.model_dump()), static=True)
-        self.rec.log(ent.META_CERTIFICATE, _text(plan.cert.to_dict()), static=True)
-        self.rec.log(ent.META_RUN, _text(run), static=True)
+        for lane in self._lanes:
+            lane.rec.log(ent.META_SCENARIO, _text(ls.text), static=True)
+            lane.rec.log(ent.META_SCENARIO_EFFECTIVE, _text(sc.model_dump()), static=True)
+            lane.rec.log(ent.META_CERTIFICATE, _text(plan.cert.to_dict()), static=True)
+            lane.rec.log(ent.META_RUN, _text(run), static=True)
+            lane.rec.send_property("teleop", rr.AnyValues(
+                version=__version__, run_id=self.run_id, scenario=ls.name,
+                controller=plan.gains.type))
         self.log_process()
-        self.rec.send_property("teleop", rr.AnyValues(
-            version=__version__, run_id=self.run_id, scenario=ls.name,
-            controller=plan.gains.type))
 
     def log_process(self, **info: Any) -> None:
         if not self.enabled:
@@ -311,13 +403,17 @@ class Recorder:
         d = {"role": self.role, "pid": os.getpid(), "host": socket.gethostname(),
              "started_unix_s": time.time(), **info}
         # one line, unlike the other documents (what a reader of an old file also finds)
-        self.rec.log(ent.meta_process(self.role), rr.TextDocument(
-            json.dumps(d, default=json_default), media_type="text/plain"), static=True)
+        doc = rr.TextDocument(json.dumps(d, default=json_default), media_type="text/plain")
+        for lane in self._lanes:
+            lane.rec.log(ent.meta_process(self.role), doc, static=True)
 
     def log_summary(self, summary: Mapping[str, Any]) -> None:
         """The live summary (with network and timing, which the telemetry does not carry)."""
-        if self.enabled:
-            self.rec.log(ent.META_SUMMARY, _text(dict(summary)), static=True)
+        if not self.enabled:
+            return
+        doc = _text(dict(summary))
+        for lane in self._lanes:
+            lane.rec.log(ent.META_SUMMARY, doc, static=True)
 
     def log_world(self, plan: Any, sites: Iterable[str] = ent.SITES) -> None:
         """Both robots and the slave's wall in 3D (``teleop.recording.world``); joint poses
@@ -325,7 +421,8 @@ class Recorder:
         if not self.enabled:
             return
         self.plan = self.plan or plan
-        self._world.log_static(plan, sites)
+        for lane in self._lanes:
+            lane.world.log_static(plan, sites)
 
     # -- telemetry, held until coalesce_ticks or max_latency_s ------------------------------
 
@@ -339,12 +436,10 @@ class Recorder:
         if not self.enabled or len(trace) == 0:
             return
         dt = self._dt(dt_s, "log_site_batch")
+        wall = None if wall_time_s is None else np.asarray(wall_time_s)
         with self._lock:
-            site = trace.site
-            self._pending_site.setdefault(site, []).append(
-                (trace, None if wall_time_s is None else np.asarray(wall_time_s), dt))
-            if self._hold(site, len(trace), _nbytes(trace)):
-                self._flush_site(site)
+            for lane in self._lanes:
+                lane.site(trace, wall, dt, self.plan)
 
     def log_joint(self, view: JointView, plan: Any = None) -> None:
         """What needs both sites, on the ticks both have (``series.log_joint``). Any tick range
@@ -355,9 +450,8 @@ class Recorder:
         view = JointView(_only(view.master, JOINT_COLUMNS), _only(view.slave, JOINT_COLUMNS),
                          view.dt_s, view.missing_ticks)
         with self._lock:
-            self._pending_joint.append((view, plan))
-            if self._hold("joint", len(view.t), _nbytes(view.master) + _nbytes(view.slave)):
-                self._flush_joint()
+            for lane in self._lanes:
+                lane.joint(view, plan)
 
     def log_net_records(self, direction: str, records: Any, dt_s: float | None = None) -> None:
         """One ``wire.NetRecords`` batch (``teleop.recording.network``), held like site batches
@@ -366,47 +460,8 @@ class Recorder:
             return
         dt = self._dt(dt_s, "log_net_records")
         with self._lock:
-            piece = self._net.take(direction, records)
-            self._pending_net.setdefault(direction, []).append((piece, dt))
-            if self._hold(f"net/{direction}", piece.records):
-                self._flush_net(direction)
-
-    def _hold(self, key: str, ticks: int, nbytes: int = 0) -> bool:
-        """One more batch held for ``key``: whether its hold is due (``coalesce_ticks`` ticks,
-        ``hold_bytes`` or ``max_latency_s`` since its first batch). The flush drops the tally."""
-        now = time.monotonic()
-        h = self._held.setdefault(key, [now, 0, 0])
-        h[1] += ticks
-        h[2] += nbytes
-        return h[1] >= self.coalesce_ticks or h[2] >= self.hold_bytes or \
-            now - h[0] >= self.max_latency_s
-
-    def _flush_site(self, site: str) -> None:
-        self._held.pop(site, None)
-        held = self._pending_site.pop(site, [])
-        if not held:
-            return
-        trace, wall = concat([t for t, _, _ in held], [w for _, w, _ in held])
-        dt = held[0][2]
-        log_site(self._cols, trace, dt, wall, self.plan)
-        self._world.log_poses(trace, dt, wall)
-
-    def _flush_net(self, direction: str) -> None:
-        self._held.pop(f"net/{direction}", None)
-        held = self._pending_net.pop(direction, [])
-        if held:
-            self._net.log(direction, [r for r, _ in held], held[0][1])
-
-    def _flush_joint(self) -> None:
-        self._held.pop("joint", None)
-        held, self._pending_joint = self._pending_joint, []
-        if not held:
-            return
-        m, _ = concat([v.master for v, _ in held], [None] * len(held))
-        s, _ = concat([v.slave for v, _ in held], [None] * len(held))
-        view = JointView(m, s, held[0][0].dt_s, sum(v.missing_ticks for v, _ in held))
-        log_joint(self._cols, view, held[-1][1])
-
+            for lane in self._lanes:
+                lane.net_records(direction, records, dt)
 
 class AsyncRecorder:
     """A writer thread in front of a ``Recorder``: ``submit`` never blocks; when the bounded
