@@ -95,6 +95,22 @@ def top_imports(module: str, n: int = 3, tree: Path = ROOT) -> str:
     return ", ".join(f"{nm} {us / 1e3:.0f}" for us, nm in rows[1:n + 1] if nm != module)
 
 
+PACKAGES = ("teleop", "master_site", "slave_site", "netem", "dashboards")
+
+
+def stale_bytecode(tree: Path) -> list[str]:
+    """The tree's modules whose bytecode is missing or older than the source: with
+    PYTHONDONTWRITEBYTECODE set (this VM) every process compiles them again at each start
+    (~0.1 s of each of the three processes for a tree edited since ``make``'s compileall)."""
+    out = []
+    for pkg in PACKAGES:
+        for src in (tree / pkg).rglob("*.py"):
+            pyc = src.parent / "__pycache__" / f"{src.stem}.{sys.implementation.cache_tag}.pyc"
+            if not pyc.exists() or pyc.stat().st_mtime < src.stat().st_mtime:
+                out.append(str(src.relative_to(tree)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--reps", type=int, default=5)
@@ -106,6 +122,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     print_machine("start-up of teleop run, per engine; imports per process")
     trees = {"": ROOT} if a.against is None else {"base ": a.against.resolve(), "": ROOT}
+    for label, tree in trees.items():
+        stale = stale_bytecode(tree)
+        if stale:
+            print(f"{label or 'this tree'}: bytecode stale or missing for {len(stale)} modules "
+                  f"(PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '')!r}): "
+                  f"every start compiles them; `python -m compileall -q {' '.join(PACKAGES)}` "
+                  "first to measure the start-up a user gets")
     for tree in trees.values():  # warm the caches (constants, r_lin, ZOH rows), the page cache
         whole(a.scenario, "inproc", a.ticks, tree)
         whole(a.scenario, "processes", a.ticks, tree)
@@ -141,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         base_t = median(imports[(t, "python -c pass")])
         irows.append([t + "python -c pass", f"{base_t:.3f}", "-", "-"])
         for k, m in ENTRIES.items():
-            v = median(imports[(t, k)])
-            irows.append([t + k, f"{v:.3f}", f"{v - base_t:.3f}", top_imports(m, tree=tree)])
+            t_k = median(imports[(t, k)])
+            irows.append([t + k, f"{t_k:.3f}", f"{t_k - base_t:.3f}", top_imports(m, tree=tree)])
     print(f"\n2. imports, s (median of {a.reps}); the largest top-level imports in ms "
           "(-X importtime, one run)")
     print(table(["entry", "python -c 'import M'", "minus the interpreter", "largest"], irows))
