@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml
 
 demo: $(BIN)/.installed
 	@# the bytecode of what changed since (a pull, an edit): cheap when nothing did
-	@$(BIN)/python -m compileall -q teleop master_site slave_site netem dashboards > /dev/null
+	@$(BIN)/python -m compileall -q teleop master_site slave_site netem dashboards
 	$(BIN)/teleop run scenarios/demo.toml
 
 test: $(BIN)/.installed lint

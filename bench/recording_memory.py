@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -48,8 +49,6 @@ NET_BATCH = 83  # records per middleman report (~12 per second at 1 kHz)
 def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
     import teleop.recording.writer as writer
     from teleop.lab.inproc import run_single
-    from teleop.net import wire
-    from teleop.observe.telemetry import JointView, SiteTrace
     from teleop.plan import make_plan
     from teleop.scenario import parse_scenario
 
@@ -59,7 +58,6 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
                                     path=demo))
     view = run_single(plan).view  # no thread has started yet: the engine is this thread
     assert view is not None, "the in-process run kept no view"
-    ms, ss, n = view.master, view.slave, len(view.t)
     viewer = None
     if mode == "both":
         from teleop.recording.viewer import free_port, rerun_cli_path, wait_port
@@ -71,10 +69,25 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
                                stderr=subprocess.DEVNULL)
         wait_port("127.0.0.1", port, 30.0, srv)
         viewer = f"rerun+http://127.0.0.1:{port}/proxy"
-    rec = writer.Recorder(save=out, viewer=viewer, run_id="mem", out=io.StringIO(),
-                          coalesce_ticks=(int(hold) if hold else writer.COALESCE_TICKS
-                                          if mode == "live" else None),
-                          write_footer=mode != "nofooter")
+    try:
+        print(" ".join(f"{x:.2f}" for x in replay(
+            writer.Recorder(save=out, viewer=viewer, run_id="mem", out=io.StringIO(),
+                            coalesce_ticks=(int(hold) if hold else writer.COALESCE_TICKS
+                                            if mode == "live" else None),
+                            write_footer=mode != "nofooter"), plan, view, rounds)))
+    finally:
+        if viewer is not None:
+            srv.terminate()
+            srv.wait(30)
+
+
+def replay(rec: Any, plan: Any, view: Any, rounds: int) -> list[float]:
+    """``rounds`` replays of the run into ``rec``, the ticks shifted each time; the resident
+    memory after each (the first stream flushed to its sink, not the held batches)."""
+    from teleop.net import wire
+    from teleop.observe.telemetry import JointView, SiteTrace
+
+    ms, ss, n = view.master, view.slave, len(view.t)
     rec.log_metadata(plan)
     rec.log_world(plan)
 
@@ -103,10 +116,7 @@ def child(mode: str, rounds: int, seconds: float, out: Path) -> None:
         rec.rec.flush()
         after.append(rss_kib(os.getpid()) / 1024)
     rec.close()
-    if viewer is not None:
-        srv.terminate()
-        srv.wait(30)
-    print(" ".join(f"{x:.2f}" for x in after))
+    return after
 
 
 def main() -> int:

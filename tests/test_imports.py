@@ -146,14 +146,15 @@ def test_the_command_line_parser_loads_no_design_lab_or_plotting():
 
 
 def test_the_rerun_sdk_is_imported_only_through_teleop_recording_sdk():
-    """``teleop.recording.sdk`` loads the SDK with its allocator's settings (mimalloc reads them
-    once, when it loads): a module that imported ``rerun`` itself could load it first, without
-    them (the launcher's memory growth of issue 14)."""
+    """``teleop.recording.sdk`` loads the SDK and pyarrow with their allocators' settings
+    (each mimalloc reads them once, when it loads): a module that imported ``rerun`` or
+    ``pyarrow`` itself could load one first, without them (the launcher's memory growth of
+    issue 14)."""
     files = sorted(p for pkg in ("teleop", "dashboards", *PROCESSES)
                    for p in (ROOT / pkg).rglob("*.py"))
     bad = [str(p.relative_to(ROOT)) for p in files
            if p != ROOT / "teleop" / "recording" / "sdk.py"
-           and {"rerun", "rerun_bindings"} & imported_modules(p)]
+           and {"rerun", "rerun_bindings", "pyarrow"} & imported_modules(p)]
     assert bad == []
 
 

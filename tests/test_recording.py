@@ -457,6 +457,7 @@ def test_a_file_beside_a_viewer_gets_the_file_s_coalescing(
     from teleop.recording.viewer import free_port, rerun_cli_path, wait_port
 
     monkeypatch.setattr(writer, "COALESCE_TICKS", 250)
+    n_view = len(view.t)
     port = free_port("127.0.0.1")
     got, path = tmp_path / "viewer.rrd", tmp_path / "file.rrd"
     srv = subprocess.Popen([str(rerun_cli_path()), "--bind", "127.0.0.1", "--port", str(port),
@@ -468,6 +469,10 @@ def test_a_file_beside_a_viewer_gets_the_file_s_coalescing(
                       out=io.StringIO()) as rec:
             assert rec.live and rec.coalesce_ticks == 250
             log_run(rec, plan, view)
+            rec.log_event("peer_lost", 7, "a peer lost", dt_s=plan.dt_s)
+            for k in range(8):
+                rec.log_net_records("master_to_slave", _netrecs(125 * k, 125))
+            rec.log_summary({"ticks": n_view, "note": "both"})
     finally:
         srv.send_signal(signal.SIGINT)
         try:
@@ -485,6 +490,26 @@ def test_a_file_beside_a_viewer_gets_the_file_s_coalescing(
     np.testing.assert_array_equal(a.sites["master"]["q"], b.sites["master"]["q"])
     np.testing.assert_array_equal(a.sites["slave"]["q"], b.sites["slave"]["q"])
     assert a.run == b.run and a.run["run_id"] == "both"
+    # what is not telemetry reaches both too, counted once: the records, an event, the summary
+    added = ent.net_added_delay("master_to_slave")
+    assert _timeline_chunks(path, added) == 1 and _timeline_chunks(got, added) > 1
+    assert _rows(_chunks(path)[added]) == _rows(_chunks(got)[added]) == 900
+    assert a.net_counts == b.net_counts
+    assert a.net_counts["master_to_slave"]["received"] == 1000
+    assert a.summary == b.summary == {"ticks": n_view, "note": "both"}
+    ev = ent.event("peer_lost")
+    assert _rows(_chunks(path)[ev]) == _rows(_chunks(got)[ev]) == 1
+
+
+def test_a_recorder_that_cannot_open_its_file_leaves_no_viewer_behind(tmp_path: Path) -> None:
+    """A served viewer is started before the file's stream; a file that cannot be created (a
+    directory) raises, and the viewer it served is stopped with it, not left running."""
+    from teleop.procs import alive, descendants
+
+    before = descendants(os.getpid())
+    with pytest.raises(RuntimeError, match="Is a directory"):
+        Recorder(serve=True, save=tmp_path, out=io.StringIO())
+    assert not alive(descendants(os.getpid()) - before)
 
 
 def _series(path: Path, entity: str) -> np.ndarray:
@@ -605,16 +630,21 @@ def test_a_recording_launcher_loads_the_sdk_with_its_allocator_returning_freed_p
                        env=dict(env, MIMALLOC_VERBOSE="1"))
     assert p.returncode == 0, p.stderr[-2000:]
     got = _purge_delays(p.stderr)
-    assert got and set(got) == {"0"}, p.stderr[-2000:]
-    probe = ("import os, teleop.recording.sdk; "
-             "print(os.environ.get('MIMALLOC_PURGE_DELAY'))")
-    for given, seen, after in ((None, "0", "None"), ("250", "250", "250")):
-        e = dict(env, MIMALLOC_VERBOSE="1", **({"MIMALLOC_PURGE_DELAY": given} if given else {}))
-        p = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,
-                           text=True, timeout=60, env=e)
-        assert p.returncode == 0, p.stderr[-2000:]
-        assert set(_purge_delays(p.stderr)) == {seen}
-        assert p.stdout.split() == [after]
+    assert len(got) == 2 and set(got) == {"0"}, p.stderr[-2000:]
+    # whichever module of the package is imported first (the writer, the reader), both
+    # allocators (the bindings' and pyarrow's) load under the setting
+    for first in ("teleop.recording.writer", "teleop.recording.reader", "teleop.recording.sdk"):
+        for given, seen, after in ((None, "0", "None"), ("250", "250", "250")):
+            e = dict(env, MIMALLOC_VERBOSE="1",
+                     **({"MIMALLOC_PURGE_DELAY": given} if given else {}))
+            p = subprocess.run(
+                [sys.executable, "-c",
+                 f"import os, {first}; print(os.environ.get('MIMALLOC_PURGE_DELAY'))"],
+                cwd=ROOT, capture_output=True, text=True, timeout=60, env=e)
+            assert p.returncode == 0, p.stderr[-2000:]
+            got = _purge_delays(p.stderr)
+            assert len(got) == 2 and set(got) == {seen}, (first, got)
+            assert p.stdout.split() == [after]
 
 
 def test_a_last_report_of_rejects_only_is_the_count_read_back(tmp_path: Path, plan: Plan) -> None:

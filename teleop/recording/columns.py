@@ -14,11 +14,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pyarrow as pa  # type: ignore[import-untyped]
 
 from teleop.observe.telemetry import Arr, SiteTrace
 from teleop.recording import entities as ent
-from teleop.recording.sdk import rr
+from teleop.recording.sdk import pa, rr
 
 Rgb = tuple[int, int, int]
 

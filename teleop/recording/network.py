@@ -49,9 +49,11 @@ class NetPiece(NamedTuple):
 class NetLog:
     """What the recorder keeps of the middleman's records between batches."""
 
-    def __init__(self, cols: Columns) -> None:
+    def __init__(self, cols: Columns, counts: dict[str, Any] | None = None) -> None:
+        """``counts``: a tally to share with the NetLogs of the other streams of one recorder
+        (what ``take`` counts, once per batch, their ``log`` reads)."""
         self.cols = cols
-        self._counts: dict[str, _Counts] = {}
+        self._counts: dict[str, _Counts] = {} if counts is None else counts
 
     def take(self, direction: str, records: Any) -> NetPiece:
         """One ``wire.NetRecords`` batch counted (in arrival order) and made columns."""

@@ -8,11 +8,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pyarrow as pa  # type: ignore[import-untyped]
 
 from teleop.errors import ConfigError
 from teleop.observe.telemetry import Arr
 from teleop.recording import entities as ent
+from teleop.recording.sdk import RrdReader, pa
 
 
 class RecordingError(ConfigError, ValueError):
@@ -23,8 +23,6 @@ class RecordingError(ConfigError, ValueError):
 def open_rrd(path: str | Path, recording_id: str | None = None) -> tuple[Any, Any, Path]:
     """``(reader, store, path)``: the file's reader and the recording asked for (the first one
     where ``recording_id`` is None)."""
-    from teleop.recording.sdk import RrdReader
-
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"{p}: no such recording")

@@ -17,6 +17,7 @@ float64 columns and the same trajectory digest.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -114,15 +115,18 @@ class _Lane:
     it feeds a viewer and a file (each at its own coalescing: the viewer kept current, the file
     in few chunks, whose footer index the SDK keeps in memory until close)."""
 
-    def __init__(self, rec: rr.RecordingStream, *, coalesce_ticks: int, max_latency_s: float,
-                 hold_bytes: int, world_rate_hz: float, say: Callable[[str], None]) -> None:
+    def __init__(self, rec: rr.RecordingStream, what: str, *, coalesce_ticks: int,
+                 max_latency_s: float, hold_bytes: int, world_rate_hz: float,
+                 say: Callable[[str], None], net_counts: dict[str, Any]) -> None:
         self.rec = rec
+        self.what = what  # "the file" or "the viewer": what a failed flush leaves short
         self.coalesce_ticks = coalesce_ticks
         self.max_latency_s = max_latency_s
         self.hold_bytes = hold_bytes
         self.cols = Columns(rec)
         self.world = World(self.cols, world_rate_hz, say)
-        self.net = NetLog(self.cols)
+        # the lanes share one tally of the records (counted once, on arrival)
+        self.net = NetLog(self.cols, counts=net_counts)
         self._pending_site: dict[str, list[tuple[SiteTrace, Arr | None, float]]] = {}
         self._pending_joint: list[tuple[JointView, Any]] = []
         self._pending_net: dict[str, list[tuple[NetPiece, float]]] = {}
@@ -139,8 +143,8 @@ class _Lane:
         if self._hold("joint", len(view.t), _nbytes(view.master) + _nbytes(view.slave)):
             self._flush_joint()
 
-    def net_records(self, direction: str, records: Any, dt: float) -> None:
-        piece = self.net.take(direction, records)
+    def net_piece(self, direction: str, piece: NetPiece, dt: float) -> None:
+        """One batch of records as ``NetLog.take`` made it (once, for every lane)."""
         self._pending_net.setdefault(direction, []).append((piece, dt))
         if self._hold(f"net/{direction}", piece.records):
             self._flush_net(direction)
@@ -235,30 +239,42 @@ class Recorder:
         self.hold_bytes = int(hold_bytes if hold_bytes is not None else FILE_HOLD_BYTES)
         #: one stream per coalescing: the viewers', then the file's (only when a viewer is fed
         #: too: at the live coalescing the file's footer index, kept in memory until close,
-        #: grew ~74 MiB per 1000 s of a 1 kHz run, bench/README "Soak, session 8")
+        #: grew ~74 MiB per 1000 s of a 1 kHz run, bench/README "Soak, session 8").
+        #: ``coalesce_ticks`` and ``max_latency_s`` given here set the first lane's.
         self._lanes: list[_Lane] = []
+        self._unflushed: list[str] = []
         # only when enabled (a disabled stream warns on every call)
         self.rec: rr.RecordingStream
         if not self.enabled:
             return
         steady_heap()
         bp = None if blueprint is None or isinstance(blueprint, str | Path) else blueprint
-        for sinks, ticks, latency in (
-                (viewer_sinks, self.coalesce_ticks, self.max_latency_s),
-                (file_sinks, coalesce_ticks if coalesce_ticks is not None else
-                 FILE_COALESCE_TICKS, max_latency_s if max_latency_s is not None else
-                 FILE_MAX_LATENCY_S)):
-            if not sinks:
-                continue
-            rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
-            rec.set_sinks(*sinks, default_blueprint=bp)
-            if isinstance(blueprint, str | Path):
-                rec.log_file_from_path(Path(blueprint))
-            rec.send_recording_name(self.run_id)
-            self._lanes.append(_Lane(
-                rec, coalesce_ticks=max(1, int(ticks)), max_latency_s=float(latency),
-                hold_bytes=self.hold_bytes, world_rate_hz=world_rate_hz,
-                say=self._say if not self._lanes else lambda _m: None))
+        counts: dict[str, Any] = {}
+        lanes = [("the viewer", viewer_sinks, self.coalesce_ticks, self.max_latency_s),
+                 ("the file", file_sinks, FILE_COALESCE_TICKS if self.live else
+                  self.coalesce_ticks, FILE_MAX_LATENCY_S if self.live else self.max_latency_s)]
+        try:
+            for what, sinks, ticks, latency in lanes:
+                if not sinks:
+                    continue
+                rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=self.recording_id)
+                rec.set_sinks(*sinks, default_blueprint=bp)
+                self._lanes.append(_Lane(
+                    rec, what, coalesce_ticks=ticks, max_latency_s=latency,
+                    hold_bytes=self.hold_bytes, world_rate_hz=world_rate_hz,
+                    say=self._say if not self._lanes else lambda _m: None, net_counts=counts))
+                if isinstance(blueprint, str | Path):
+                    rec.log_file_from_path(Path(blueprint))
+                rec.send_recording_name(self.run_id)
+        except BaseException:
+            # a lane that could not start (a file that cannot be created): nothing is left
+            # connected or served behind the error
+            for lane in self._lanes:
+                with contextlib.suppress(Exception):
+                    lane.rec.disconnect()
+            if self.server is not None:
+                self.server.stop()
+            raise
         self.rec = self._lanes[0].rec
 
     def _sinks(self, *, viewer: str | None, spawn: bool, serve: bool | str,
@@ -310,14 +326,25 @@ class Recorder:
         print(msg, file=self._out, flush=True)
 
     def flush(self, timeout_s: float = 10.0) -> None:
-        """Send every held batch and wait for the sinks."""
+        """Send every held batch and wait for the sinks, within ``timeout_s`` for all; the
+        file's first, so that a stalled viewer does not keep the file from its data. Every
+        lane is tried; then the first error is raised (``_unflushed`` names what it left
+        short)."""
         if not self.enabled:
             return
-        with self._lock:
-            for lane in self._lanes:
-                lane.flush_held(self.plan)
-        for lane in self._lanes:
-            lane.rec.flush(timeout_sec=timeout_s)
+        deadline = time.monotonic() + timeout_s
+        first: Exception | None = None
+        self._unflushed = []
+        for lane in sorted(self._lanes, key=lambda ln: ln.what != "the file"):
+            try:
+                with self._lock:
+                    lane.flush_held(self.plan)
+                lane.rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
+            except Exception as e:  # noqa: BLE001 - the other lane is still flushed
+                self._unflushed.append(lane.what)
+                first = first or e
+        if first is not None:
+            raise first
 
     def close(self, *, keep_serving: bool = False) -> None:
         """Flush and close the sinks (the file gets its footer). A served viewer is stopped
@@ -331,7 +358,9 @@ class Recorder:
             except Exception as e:  # noqa: BLE001 - said in one line, never a traceback
                 # said, and the process leaves through the interpreter's teardown (no fast
                 # exit), where the SDK's own shutdown flushes once more
-                where = f" {self.save_path} may lack its last data" if self.save_path else ""
+                short = [str(self.save_path) if w == "the file" and self.save_path else w
+                         for w in self._unflushed or ["the recording"]]
+                where = f" {' and '.join(short)} may lack its last data"
                 self._say(f"rerun: the recording could not be flushed ({type(e).__name__}: "
                           f"{e});{where}")
                 need_teardown("recording not flushed")
@@ -460,8 +489,10 @@ class Recorder:
             return
         dt = self._dt(dt_s, "log_net_records")
         with self._lock:
+            piece = self._lanes[0].net.take(direction, records)
             for lane in self._lanes:
-                lane.net_records(direction, records, dt)
+                lane.net_piece(direction, piece, dt)
+
 
 class AsyncRecorder:
     """A writer thread in front of a ``Recorder``: ``submit`` never blocks; when the bounded
