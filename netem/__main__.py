@@ -23,7 +23,7 @@ from teleop.flags import (
     overrides_of,
     token_of,
 )
-from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of
+from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of, steady_heap
 from teleop.net import link
 from teleop.scenario import load_scenario
 
@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="netem %(levelname)s %(message)s", stream=sys.stderr)
     stop = install_signal_handlers()
+    steady_heap()
     try:
         lifeline_of(args.lifeline_fd, stop, say=lambda m: log.warning("%s", m))
         apply_zenoh_config(args)

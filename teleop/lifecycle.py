@@ -59,6 +59,39 @@ def install_signal_handlers(*, second_raises: bool = True) -> threading.Event:
     return stop
 
 
+#: glibc's mallopt parameters M_TRIM_THRESHOLD and M_MMAP_THRESHOLD, fixed at their defaults
+#: (see ``steady_heap``)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 128 << 10
+_heap_fixed = False
+
+
+def steady_heap() -> bool:
+    """Keep a process's heap from keeping what a moment needed (issue 14, bench/README "Soak"):
+    every process of a run calls it when it starts (a recorder too). Such moments: a
+    recording's flush concatenates held batches into arrays of 100 KB-10 MB; after a stall of
+    the whole host (a second without CPU) the sites catch up and thousands of messages wait at
+    once (the middleman's growth was one glibc arena of a non-main thread: Zenoh's, most
+    likely its receive buffers). glibc raises its mmap threshold to the size of the largest mmapped
+    block freed so far, and its trim threshold with it, so after one such moment the heap keeps
+    what it grew to, fragmented. Both fixed at glibc's default (128 KiB): a recording launcher
+    from t = 60 s of a 150 s wall run +9.8 -> +4.7 MiB, flat from 80 s; the middleman after a
+    1 s stall of all four processes +25 to +32 MiB -> +3 to +9 MiB (the sites the same either
+    way). Once per process; False where the C library is not glibc (nothing done)."""
+    global _heap_fixed
+    if _heap_fixed:
+        return True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        _heap_fixed = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and \
+            bool(libc.mallopt(_M_TRIM_THRESHOLD, MMAP_THRESHOLD_BYTES))
+    except (OSError, AttributeError):
+        return False
+    return _heap_fixed
+
+
 #: the flag ``install_signal_handlers`` made for this process (None before)
 _stop: threading.Event | None = None
 

@@ -583,10 +583,27 @@ def mmapped(nbytes):
 del_big = np.ones(3 << 20); del del_big  # a 24 MB block freed: glibc's threshold rises to it
 before = mmapped(12 << 20)
 if sys.argv[1] == "fix":
-    from teleop.recording.writer import steady_heap
+    from teleop.lifecycle import steady_heap
     assert steady_heap()
 print(before, mmapped(20 << 20))
 """
+
+
+@pytest.mark.parametrize("module, function", [("teleop.site.main", "site_main"),
+                                              ("netem.__main__", "main"),
+                                              ("teleop.cli.run", "cmd_run")])
+def test_every_process_of_a_run_fixes_its_heap_when_it_starts(module: str, function: str) -> None:
+    """The sites, the middleman and the launcher each call ``lifecycle.steady_heap`` (the
+    middleman kept +25 to +32 MiB after a 1 s stall of the host without it, bench/README
+    "Soak, session 8")."""
+    import ast
+    import importlib
+    import inspect
+
+    fn = getattr(importlib.import_module(module), function)
+    calls = {n.func.id for n in ast.walk(ast.parse(inspect.getsource(fn)))
+             if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+    assert "steady_heap" in calls
 
 
 def test_a_recording_process_keeps_flush_sized_arrays_off_its_heap(tmp_path: Path) -> None:

@@ -37,6 +37,7 @@ from teleop.lifecycle import (
     EXIT_OK,
     EXIT_PEER,
     Lifeline,
+    steady_heap,
     wait_ready_file,
 )
 
@@ -203,6 +204,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from teleop.site.clock import lockstep_spin_s
 
     lockstep_spin_s()  # the sites read it from the environment: a bad value fails here, once
+    steady_heap()  # as every process of the run (a collector behind a burst keeps no heap)
     run_id = a.run_id or f"r{int(time.time())}-{secrets.token_hex(3)}"
     work = Path(tempfile.mkdtemp(prefix=f"teleop-{run_id}-"))
     try:

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from teleop import __version__
-from teleop.lifecycle import need_teardown
+from teleop.lifecycle import need_teardown, steady_heap
 from teleop.observe.telemetry import Arr, JointView, SiteTrace
 from teleop.recording import entities as ent
 from teleop.recording.columns import Columns, concat, json_default, ns
@@ -67,37 +67,6 @@ JOINT_COLUMNS = ("q", "qd", "qh", "qhd", "M", "V2")
 def _text(obj: Any) -> rr.TextDocument:
     return rr.TextDocument(obj if isinstance(obj, str) else json.dumps(
         obj, indent=1, default=json_default), media_type="text/plain")
-
-
-#: glibc's mallopt parameters M_TRIM_THRESHOLD and M_MMAP_THRESHOLD, fixed at their defaults
-#: (see ``steady_heap``)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-MMAP_THRESHOLD_BYTES = 128 << 10
-_heap_fixed = False
-
-
-def steady_heap() -> bool:
-    """Keep a recording process's heap from growing with the run (issue 14, bench/README
-    "Soak"): every flush concatenates held batches into arrays of 100 KB-10 MB that live for a
-    moment. glibc raises its mmap threshold to the size of the largest mmapped block freed so
-    far, so after the first flush all of these come from the heap, which fragments and grows
-    a few MiB per minute without ever being returned. Fixing the threshold at its default
-    keeps them mmapped, each returned at its free (a 150 s wall run, launcher RSS from t = 60 s:
-    +9.8 -> +4.7 MiB, flat from 80 s); the trim threshold, which glibc raises with it, goes
-    back to its default too. Once per process; False where the C library is not glibc
-    (nothing done)."""
-    global _heap_fixed
-    if _heap_fixed:
-        return True
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None)
-        _heap_fixed = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and \
-            bool(libc.mallopt(_M_TRIM_THRESHOLD, MMAP_THRESHOLD_BYTES))
-    except (OSError, AttributeError):
-        return False
-    return _heap_fixed
 
 
 def _nbytes(trace: SiteTrace) -> int:

@@ -21,7 +21,7 @@ from teleop.flags import (
     load_plan,
     token_of,
 )
-from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of
+from teleop.lifecycle import EXIT_INT, install_signal_handlers, lifeline_of, steady_heap
 from teleop.net.roles import Site
 from teleop.site.process import SiteOptions, run_site
 
@@ -39,6 +39,7 @@ def site_main(role: Site, argv: list[str] | None,
     p.add_argument("--gui", action="store_true", help="open a PyBullet window (needs a display)")
     a = p.parse_args(argv)
     stop = install_signal_handlers()
+    steady_heap()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         lifeline_of(a.lifeline_fd, stop, say=None if a.quiet else
