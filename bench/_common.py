@@ -96,15 +96,35 @@ def busy_processes(threshold_pct: float = 20.0) -> list[str]:
     return res
 
 
-def rss_kib(pid: int) -> int:
-    """Resident memory of process `pid` in KiB (VmRSS), 0 once it is gone."""
+def status_kib(pid: int, *fields: str) -> dict[str, int]:
+    """The KiB figures ``fields`` of process `pid`'s /proc status (VmRSS, RssAnon, RssFile,
+    ...), each 0 where absent or once the process is gone."""
+    got = dict.fromkeys(fields, 0)
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
+            key, _, rest = line.partition(":")
+            if key in got:
+                got[key] = int(rest.split()[0])
     except OSError:
         pass
-    return 0
+    return got
+
+
+def rss_kib(pid: int) -> int:
+    """Resident memory of process `pid` in KiB (VmRSS), 0 once it is gone."""
+    return status_kib(pid, "VmRSS")["VmRSS"]
+
+
+#: the child processes of a ``teleop run``, by their ``python -m`` module
+RUN_CHILDREN = ("netem", "master_site", "slave_site")
+
+
+def run_children(run_id: str) -> dict[str, int]:
+    """The pids of run `run_id`'s children found so far (``teleop.procs.module_pid``)."""
+    from teleop.procs import module_pid
+
+    found = {m: module_pid(run_id, m) for m in RUN_CHILDREN}
+    return {m: p for m, p in found.items() if p is not None}
 
 
 def q(xs: Iterable[float] | np.ndarray, p: float) -> float:

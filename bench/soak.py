@@ -32,25 +32,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._common import rss_kib  # noqa: E402
-from teleop.procs import module_pid  # noqa: E402
+from bench._common import RUN_CHILDREN, rss_kib, run_children, status_kib  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-ROLES = ("launcher", "netem", "master_site", "slave_site")
+ROLES = ("launcher", *RUN_CHILDREN)
 
 
 def rss_parts_kib(pid: int) -> tuple[int, int]:
     """The anonymous and the file-backed parts of a process's resident memory (KiB): a step in
     the second is code and mapped files paged in, not the process's own allocations."""
-    got = {"RssAnon:": 0, "RssFile:": 0}
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            key = line.split(maxsplit=1)[0] if line else ""
-            if key in got:
-                got[key] = int(line.split()[1])
-    except OSError:
-        pass
-    return got["RssAnon:"], got["RssFile:"]
+    got = status_kib(pid, "RssAnon", "RssFile")
+    return got["RssAnon"], got["RssFile"]
 
 
 def open_fds(pid: int) -> int:
@@ -58,11 +50,6 @@ def open_fds(pid: int) -> int:
         return len(os.listdir(f"/proc/{pid}/fd"))
     except OSError:
         return 0
-
-
-def pids_of(run_id: str) -> dict[str, int]:
-    found = {m: module_pid(run_id, m) for m in ("netem", "master_site", "slave_site")}
-    return {m: p for m, p in found.items() if p is not None}
 
 
 Sample = tuple[int, int, tuple[int, int]]  # RSS KiB, open fds, (anon, file) KiB
@@ -130,7 +117,7 @@ def main() -> int:
                 if time.monotonic() - t0 > a.timeout:
                     p.terminate()
                     break
-                procs = pids_of(run_id)
+                procs = run_children(run_id)
                 procs["launcher"] = p.pid
                 row = {k: (rss_kib(v), open_fds(v), rss_parts_kib(v)) for k, v in procs.items()}
                 t = time.monotonic() - t0

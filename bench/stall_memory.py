@@ -24,10 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._common import ROOT, print_machine, rss_kib  # noqa: E402
-from teleop.procs import module_pid  # noqa: E402
-
-ROLES = ("netem", "master_site", "slave_site")
+from bench._common import ROOT, RUN_CHILDREN, print_machine, rss_kib, run_children  # noqa: E402
 
 
 def main() -> int:
@@ -45,11 +42,11 @@ def main() -> int:
     try:
         t0 = time.monotonic()
         pids: dict[str, int] = {}
-        while len(pids) < len(ROLES) + 1:  # the run's processes, within 60 s
+        while len(pids) < len(RUN_CHILDREN) + 1:  # the run's processes, within 60 s
             if p.poll() is not None or time.monotonic() - t0 > 60:
                 print(f"the run did not start: {(p.stderr.read() if p.stderr else '')[-400:]}")
                 return 1
-            pids = {"launcher": p.pid, **{m: q for m in ROLES if (q := module_pid(run_id, m))}}
+            pids = {"launcher": p.pid, **run_children(run_id)}
             time.sleep(0.2)
         while time.monotonic() - t0 < 15:  # past the start-up
             time.sleep(0.2)
